@@ -1,0 +1,202 @@
+"""Shared machinery of the object-centric MuJoCo environments.
+
+:class:`ObjectCentricMujocoEnv` holds what PLAYGROUND and CONSTRUCTION have in
+common: the object-centric ``Composite`` specs, action validation, fixed-length
+episodes, seeding with the env's own generator and headless rendering. A
+subclass builds its MuJoCo model and implements four small hooks.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ceeus_torchrl.keys import SUCCESS
+
+
+class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
+    """Base class of a MuJoCo env with object-centric TensorDict keys.
+
+    The observation spec is ``("agent", "observation")`` of shape
+    ``[agent_dim]`` and a sub-``Composite`` ``"objects"`` of shape ``[N]``
+    holding ``"observation"`` ``[N, object_dim]``, and where present
+    ``"static"`` ``[N, static_dim]`` and ``"goal"`` ``[N, goal_dim]``, plus
+    ``"success"`` ``[1]``. Episodes have a fixed length and end with
+    ``truncated=True``; no task terminates early.
+
+    Subclasses set ``agent_dim``, ``object_dim``, ``static_dim``,
+    ``goal_dim`` and ``action_dim``, build ``self.model`` / ``self.data``
+    before calling :meth:`_make_specs`, and implement :meth:`_reset_simulation`,
+    :meth:`_simulate`, :meth:`_observation` and :meth:`_reward_and_success`.
+
+    Args:
+        num_objects: number of objects (nodes of the object graph).
+        max_episode_steps: steps after which ``truncated`` (and ``done``) is set.
+        seed: seed of the env's own generator; ``None`` draws a random one.
+        device: device of the returned tensors.
+    """
+
+    batch_locked = True
+    agent_dim: int
+    object_dim: int
+    static_dim: int = 0
+    goal_dim: int = 0
+    action_dim: int
+
+    def __init__(
+        self,
+        *,
+        num_objects: int,
+        max_episode_steps: int,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        super().__init__(device=device, batch_size=())
+        self.num_objects = int(num_objects)
+        self.max_episode_steps = int(max_episode_steps)
+        self._rng = np.random.default_rng(seed)
+        self._elapsed_steps = 0
+        self._renderer: mujoco.Renderer | None = None
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ------------------------------------------------------------------ hooks
+    @abc.abstractmethod
+    def _reset_simulation(self) -> None:
+        """Draw a new initial state (and goal) with ``self._rng``."""
+
+    @abc.abstractmethod
+    def _simulate(self, action: np.ndarray) -> None:
+        """Apply a validated, clipped action and advance one env step."""
+
+    @abc.abstractmethod
+    def _observation(self) -> dict[str, np.ndarray]:
+        """Return ``agent``, ``objects`` and optionally ``static`` / ``goal`` arrays."""
+
+    @abc.abstractmethod
+    def _reward_and_success(self, obs: dict[str, torch.Tensor]) -> tuple[float, float]:
+        """Return the task reward and the solved fraction for the current state."""
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n = self.num_objects
+        objects = {"observation": Unbounded((n, self.object_dim), dtype=torch.float32)}
+        if self.static_dim:
+            objects["static"] = Unbounded((n, self.static_dim), dtype=torch.float32)
+        if self.goal_dim:
+            objects["goal"] = Unbounded((n, self.goal_dim), dtype=torch.float32)
+        self.observation_spec = Composite(
+            agent=Composite(observation=Unbounded((self.agent_dim,), dtype=torch.float32)),
+            objects=Composite(objects, shape=(n,)),
+            success=Bounded(0.0, 1.0, (1,), dtype=torch.float32),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (self.action_dim,), dtype=torch.float32)
+        self.reward_spec = Unbounded((1,), dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Bounded(0, 1, (1,), dtype=torch.bool),
+            terminated=Bounded(0, 1, (1,), dtype=torch.bool),
+            truncated=Bounded(0, 1, (1,), dtype=torch.bool),
+        )
+
+    # ------------------------------------------------------------- EnvBase API
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def _observation_td(self) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+        arrays = self._observation()
+        tensors = {
+            k: torch.as_tensor(np.asarray(v, dtype=np.float32), device=self.device)
+            for k, v in arrays.items()
+        }
+        objects = {"observation": tensors["objects"]}
+        for key in ("static", "goal"):
+            if key in tensors:
+                objects[key] = tensors[key]
+        td = TensorDict(
+            {
+                "agent": TensorDict({"observation": tensors["agent"]}, []),
+                "objects": TensorDict(objects, [self.num_objects]),
+            },
+            batch_size=[],
+            device=self.device,
+        )
+        return td, tensors
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._reset_simulation()
+        self._elapsed_steps = 0
+        td, _ = self._observation_td()
+        false = torch.zeros(1, dtype=torch.bool, device=self.device)
+        td.set(SUCCESS, torch.zeros(1, device=self.device))
+        td.set("done", false.clone())
+        td.set("terminated", false.clone())
+        td.set("truncated", false.clone())
+        return td
+
+    def _validated_action(self, tensordict: TensorDictBase) -> np.ndarray:
+        action = tensordict.get("action", None)
+        if action is None:
+            raise KeyError(f"{type(self).__name__}.step: the input has no 'action' entry")
+        if tuple(action.shape) != (self.action_dim,):
+            raise ValueError(
+                f"{type(self).__name__}.step: action must have shape ({self.action_dim},), "
+                f"got {tuple(action.shape)}"
+            )
+        action = action.detach().to("cpu", torch.float64).numpy()
+        if not np.isfinite(action).all():
+            raise ValueError(
+                f"{type(self).__name__}.step: action contains NaN or inf: {action.tolist()}"
+            )
+        return np.clip(action, -1.0, 1.0)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._simulate(self._validated_action(tensordict))
+        self._elapsed_steps += 1
+        td, tensors = self._observation_td()
+        reward, success = self._reward_and_success(tensors)
+        truncated = self._elapsed_steps >= self.max_episode_steps
+        td.set("reward", torch.tensor([reward], dtype=torch.float32, device=self.device))
+        td.set(SUCCESS, torch.tensor([success], dtype=torch.float32, device=self.device))
+        td.set("done", torch.tensor([truncated], device=self.device))
+        td.set("terminated", torch.zeros(1, dtype=torch.bool, device=self.device))
+        td.set("truncated", torch.tensor([truncated], device=self.device))
+        return td
+
+    # -------------------------------------------------------------- rendering
+    def render(
+        self, height: int = 240, width: int = 320, camera: int | str = -1
+    ) -> np.ndarray:
+        """Render the current state offscreen with MuJoCo's own renderer.
+
+        Works headless: set ``MUJOCO_GL=egl`` (Mesa's software EGL needs no
+        GPU) or ``MUJOCO_GL=osmesa`` with Debian's ``libosmesa6``.
+
+        Args:
+            height: image height in pixels.
+            width: image width in pixels.
+            camera: camera name or id; ``-1`` is the free camera.
+
+        Returns:
+            A ``uint8`` array of shape ``[height, width, 3]``.
+        """
+        renderer = self._renderer
+        if renderer is None or (renderer.height, renderer.width) != (height, width):
+            if renderer is not None:
+                renderer.close()
+            renderer = self._renderer = mujoco.Renderer(self.model, height, width)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render().copy()
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,27 @@
+"""TensorDict keys shared by the real environments, the model env and all modules.
+
+Real and imagined environments use the same keys, so a module written against
+them can move between a MuJoCo env, the model-based env and other pipelines.
+"""
+
+from __future__ import annotations
+
+AGENT_OBS = ("agent", "observation")
+"""Robot / agent state, ``[*B, d_agent]`` (``[*B, E, d_agent]`` in imagination)."""
+
+OBJECTS_OBS = ("objects", "observation")
+"""Dynamic object state, ``[*B, N, d_obj]`` (``[*B, E, N, d_obj]`` in imagination)."""
+
+OBJECTS_STATIC = ("objects", "static")
+"""Time-invariant object features, ``[*B, N, d_static]``; absent when there are none."""
+
+OBJECTS_GOAL = ("objects", "goal")
+"""Per-object goal, ``[*B, N, d_goal]``; present when the task has one."""
+
+ACTION = "action"
+"""Action in ``[-1, 1]``, ``[*B, d_action]``."""
+
+SUCCESS = "success"
+"""Fraction of objects solved at this step, ``[*B, 1]`` float."""
+
+__all__ = ["ACTION", "AGENT_OBS", "OBJECTS_GOAL", "OBJECTS_OBS", "OBJECTS_STATIC", "SUCCESS"]

@@ -1,0 +1,5 @@
+"""ceeus_torchrl.rewards."""
+
+from __future__ import annotations
+
+__all__: list[str] = []
