@@ -2,4 +2,8 @@
 
 from __future__ import annotations
 
-__all__: list[str] = []
+from ceeus_torchrl.envs.construction import ConstructionEnv
+from ceeus_torchrl.envs.model_based import REWARD_PER_MEMBER, ObjectCentricModelEnv
+from ceeus_torchrl.envs.playground import PlaygroundEnv
+
+__all__: list[str] = ["ConstructionEnv", "ObjectCentricModelEnv", "PlaygroundEnv", "REWARD_PER_MEMBER"]

@@ -192,6 +192,9 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
             if renderer is not None:
                 renderer.close()
             renderer = self._renderer = mujoco.Renderer(self.model, height, width)
+        # mj_step leaves the kinematics one substep stale; refresh them (this
+        # touches no state that the next step reads).
+        mujoco.mj_kinematics(self.model, self.data)
         renderer.update_scene(self.data, camera=camera)
         return renderer.render().copy()
 

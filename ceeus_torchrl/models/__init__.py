@@ -1,5 +1,47 @@
-"""ceeus_torchrl.models."""
+"""Batched-ensemble world models (GNN and MLP), normalisers, training and checkpoints."""
 
 from __future__ import annotations
 
-__all__: list[str] = []
+from ceeus_torchrl.models.checkpoint import (
+    build_world_model,
+    load_world_model,
+    save_world_model,
+)
+from ceeus_torchrl.models.gnn import ENV_DIMS, GNNEnsemble, GNNEnsembleNet, off_diagonal
+from ceeus_torchrl.models.layers import (
+    EnsembleLayerNorm,
+    EnsembleLinear,
+    EnsembleMLP,
+    ensemble_init_,
+)
+from ceeus_torchrl.models.mlp import MLPEnsemble, MLPEnsembleNet
+from ceeus_torchrl.models.normalizer import RunningNormalizer
+from ceeus_torchrl.models.training import (
+    TRAINING_PRESETS,
+    EnsembleTrainer,
+    TrainResult,
+    Transitions,
+    read_transitions,
+)
+
+__all__: list[str] = [
+    "ENV_DIMS",
+    "TRAINING_PRESETS",
+    "EnsembleLayerNorm",
+    "EnsembleLinear",
+    "EnsembleMLP",
+    "EnsembleTrainer",
+    "GNNEnsemble",
+    "GNNEnsembleNet",
+    "MLPEnsemble",
+    "MLPEnsembleNet",
+    "RunningNormalizer",
+    "TrainResult",
+    "Transitions",
+    "build_world_model",
+    "ensemble_init_",
+    "load_world_model",
+    "off_diagonal",
+    "read_transitions",
+    "save_world_model",
+]

@@ -2,4 +2,12 @@
 
 from __future__ import annotations
 
-__all__: list[str] = []
+from ceeus_torchrl.planners.colored_noise import colored_noise, colored_noise_actions
+from ceeus_torchrl.planners.icem import ICEMPlanner, icem_settings
+
+__all__: list[str] = [
+    "ICEMPlanner",
+    "colored_noise",
+    "colored_noise_actions",
+    "icem_settings",
+]

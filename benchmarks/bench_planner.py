@@ -1,0 +1,329 @@
+"""One iCEM planning call at the CEE-US free-play settings, side by side.
+
+Run ``python benchmarks/bench_planner.py`` (options: ``--threads``,
+``--repeats``, ``--settings construction playground``, ``--no-compile``,
+``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
+E 5, 4 blocks, GNN width 128; PLAYGROUND: same with 4 objects, width 64 and
+static features) it builds one :class:`~ceeus_torchrl.envs.ObjectCentricModelEnv`
+over a :class:`~ceeus_torchrl.models.GNNEnsemble` with the ensemble
+disagreement reward, and times one planning call of
+
+* ``icem compiled``: :class:`~ceeus_torchrl.planners.ICEMPlanner`, tensor fast
+  path, ``compile=True`` (the whole rollout; the first, compiling call is
+  excluded from the timings and reported);
+* ``icem compiled/step``: the same with ``compile_scope="step"`` (one model
+  step compiled, much shorter compile);
+* ``icem eager``: the same, ``compile=False``;
+* ``icem env.rollout``: the same planner forced onto TorchRL's ``env.rollout``;
+* ``torchrl CEMPlanner``: TorchRL's ``CEMPlanner`` on the same env and budget
+  (P 128, H 30, 3 iterations, top-k 10);
+* ``icem scatter-GNN``: the eager fast-path planner with the original's
+  gather/scatter edge-list GNN (imported from ``bench_world_models.py`` when it
+  provides one; skipped otherwise);
+
+as the median (and minimum) over ``--repeats`` calls, interleaved round-robin in
+shuffled order so that load from other processes hits all variants alike. It
+prints the ratios against ``torchrl CEMPlanner`` (target >= 2x) and against the
+scatter GNN (target >= 5x), and the matmul FLOP/s achieved by the planner
+(FLOPs counted with ``torch.utils.flop_counter`` on one call) as a fraction of
+the measured fp32 ``torch.mm`` peak at the same thread count (target >= 50 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch.utils.flop_counter import FlopCounterMode
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.modules import CEMPlanner, WorldModelWrapper
+
+from ceeus_torchrl.envs import ObjectCentricModelEnv
+from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
+from ceeus_torchrl.models import GNNEnsemble
+from ceeus_torchrl.planners import ICEMPlanner, icem_settings
+from ceeus_torchrl.rewards import EnsembleDisagreementReward
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+SETTINGS: dict[str, dict[str, Any]] = {
+    "construction": {
+        "dims": {"agent_dim": 10, "object_dim": 12, "static_dim": 0, "action_dim": 4},
+        "hidden": 128,
+        "num_objects": 4,
+        "task": "construction_free_play",
+    },
+    "playground": {
+        "dims": {"agent_dim": 4, "object_dim": 6, "static_dim": 3, "action_dim": 2},
+        "hidden": 64,
+        "num_objects": 4,
+        "task": "playground_free_play",
+    },
+}
+BUDGET = {"planning_horizon": 30, "num_samples": 128, "num_elites": 10, "iterations": 3}
+ENSEMBLE = 5
+
+
+def _state_spec(setting: dict[str, Any]) -> Composite:
+    dims, n = setting["dims"], setting["num_objects"]
+    objects = {"observation": Unbounded((n, dims["object_dim"]))}
+    if dims["static_dim"]:
+        objects["static"] = Unbounded((n, dims["static_dim"]))
+    return Composite(
+        agent=Composite(observation=Unbounded((dims["agent_dim"],))),
+        objects=Composite(objects, shape=(n,)),
+    )
+
+
+def _model_env(transition: Any, setting: dict[str, Any]) -> ObjectCentricModelEnv:
+    return ObjectCentricModelEnv(
+        WorldModelWrapper(transition, EnsembleDisagreementReward()),
+        state_spec=_state_spec(setting),
+        action_spec=Bounded(-1.0, 1.0, (setting["dims"]["action_dim"],)),
+        ensemble_size=ENSEMBLE,
+    )
+
+
+class _EdgeListTransition(torch.nn.Module):
+    """Positional-tensor wrapper (CONTRACT) of ``bench_world_models.EdgeListGNN``.
+
+    ``EdgeListGNN`` takes ``[B, E, ...]`` with a fixed number of graphs ``B``;
+    the planner's imagined state is ``[Bf, P, E, ...]``, so the leading dims
+    are flattened on the way in and restored on the way out.
+    """
+
+    def __init__(self, edge_list: Any) -> None:
+        super().__init__()
+        self.edge_list = edge_list
+        self.ensemble_size = ENSEMBLE
+
+    def forward(self, agent: torch.Tensor, objects: torch.Tensor, action: torch.Tensor):
+        lead = agent.shape[:-2]
+        g, x = self.edge_list(
+            agent.reshape(-1, *agent.shape[-2:]),
+            objects.reshape(-1, *objects.shape[-3:]),
+            action.reshape(-1, action.shape[-1]),
+        )
+        return g.reshape(*lead, *g.shape[1:]), x.reshape(*lead, *x.shape[1:])
+
+
+def _scatter_gnn(model: GNNEnsemble, setting: dict[str, Any]) -> Any | None:
+    """The original gather/scatter formulation (bench_world_models.EdgeListGNN), same weights."""
+    if setting["dims"]["static_dim"]:
+        print(
+            "  (scatter GNN skipped: bench_world_models.EdgeListGNN has no static features)"
+        )
+        return None
+    try:
+        from bench_world_models import EdgeListGNN  # noqa: PLC0415
+    except Exception as exc:  # noqa: BLE001 - companion script of the world-model agent
+        print(
+            f"  (scatter GNN skipped: importing bench_world_models.EdgeListGNN failed: {exc!r})"
+        )
+        return None
+    edge_list = EdgeListGNN(
+        model, num_graphs=BUDGET["num_samples"], num_objects=setting["num_objects"]
+    )
+    return TensorDictModule(
+        _EdgeListTransition(edge_list),
+        in_keys=[AGENT_OBS, OBJECTS_OBS, ACTION],
+        out_keys=[AGENT_OBS, OBJECTS_OBS],
+    )
+
+
+def matmul_peak(threads: int) -> tuple[float, str]:
+    """Best fp32 ``torch.mm`` FLOP/s at the current thread count (``_common``)."""
+    from _common import matmul_peak_gflops  # noqa: PLC0415
+
+    _, best = matmul_peak_gflops()
+    return best * 1e9, f"_common.matmul_peak_gflops, n=1024, {threads} thread(s)"
+
+
+def _count_flops(call: Callable[[], Any]) -> float:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        call()
+    return float(counter.get_total_flops())
+
+
+def bench_setting(
+    name: str, threads: int, repeats: int, use_compile: bool, seed: int = 0
+) -> dict[str, Any]:
+    setting = SETTINGS[name]
+    torch.manual_seed(seed)
+    model = GNNEnsemble(
+        **setting["dims"], hidden=setting["hidden"], ensemble_size=ENSEMBLE
+    )
+    model.eval()
+    env = _model_env(model, setting)
+    real: TensorDict = _state_spec(setting).rand()
+    settings = {**icem_settings(setting["task"]), **BUDGET}
+
+    planners: dict[str, Callable[[], Any]] = {}
+    first_call: dict[str, float] = {}
+
+    def make_icem(env_: ObjectCentricModelEnv, **kw: Any) -> Callable[[], Any]:
+        planner = ICEMPlanner(env_, **settings, seed=seed, **kw)
+        return lambda: planner(real.clone())
+
+    if use_compile:
+        planners["icem compiled"] = make_icem(env, compile=True)
+        planners["icem compiled/step"] = make_icem(
+            env, compile=True, compile_scope="step"
+        )
+    planners["icem eager"] = make_icem(env, compile=False)
+    planners["icem env.rollout"] = make_icem(env, compile=False, use_fast_path=False)
+    cem = CEMPlanner(
+        env, BUDGET["planning_horizon"], BUDGET["iterations"], BUDGET["num_samples"], 10
+    )
+    planners["torchrl CEMPlanner"] = lambda: cem(real.clone())
+    scatter = _scatter_gnn(model, setting)
+    if scatter is not None:
+        planners["icem scatter-GNN"] = make_icem(
+            _model_env(scatter, setting), compile=False
+        )
+
+    first_action: dict[str, torch.Tensor] = {}
+    for label, call in planners.items():  # warm-up (and compile)
+        t0 = time.perf_counter()
+        first_action[label] = call()["action"]
+        first_call[label] = time.perf_counter() - t0
+    times: dict[str, list[float]] = {label: [] for label in planners}
+    order = list(planners)
+    rng = random.Random(seed)
+    for _ in range(repeats):
+        rng.shuffle(order)
+        for label in order:
+            t0 = time.perf_counter()
+            planners[label]()
+            times[label].append(time.perf_counter() - t0)
+
+    flops = _count_flops(planners["icem eager"])
+    peak, peak_source = matmul_peak(threads)
+    result: dict[str, Any] = {
+        "setting": name,
+        "threads": threads,
+        "repeats": repeats,
+        "budget": {
+            **BUDGET,
+            "ensemble": ENSEMBLE,
+            "objects": setting["num_objects"],
+            "hidden": setting["hidden"],
+        },
+        "median_s": {k: statistics.median(v) for k, v in times.items()},
+        "min_s": {k: min(v) for k, v in times.items()},
+        "first_call_s": first_call,
+        "matmul_gflop_per_call": flops / 1e9,
+        "peak_gflops": peak / 1e9,
+        "peak_source": peak_source,
+    }
+    result["first_action_max_abs_diff_vs_eager"] = {
+        k: float((v - first_action["icem eager"]).abs().max())
+        for k, v in first_action.items()
+        if k.startswith("icem")
+    }
+    med = result["median_s"]
+    icems = [
+        k
+        for k in med
+        if k.startswith("icem") and "scatter" not in k and "rollout" not in k
+    ]
+    best = min(icems, key=med.__getitem__)
+    result["fastest_icem"] = best
+    result["speedup_vs_cem"] = med["torchrl CEMPlanner"] / med[best]
+    result["speedup_eager_vs_cem"] = med["torchrl CEMPlanner"] / med["icem eager"]
+    if "icem scatter-GNN" in med:
+        result["speedup_vs_scatter"] = med["icem scatter-GNN"] / med[best]
+    result["achieved_gflops"] = {
+        k: flops / v / 1e9
+        for k, v in med.items()
+        if k.startswith("icem") and "scatter" not in k
+    }
+    result["fraction_of_peak"] = {
+        k: v * 1e9 / peak for k, v in result["achieved_gflops"].items()
+    }
+    return result
+
+
+def _print(result: dict[str, Any]) -> None:
+    b = result["budget"]
+    print(
+        f"\n== {result['setting']}: P {b['num_samples']}, H {b['planning_horizon']}, "
+        f"{b['iterations']} iterations, E {b['ensemble']}, {b['objects']} objects, "
+        f"hidden {b['hidden']}; {result['threads']} thread(s), {result['repeats']} repeats"
+    )
+    print(f"{'variant':<22}{'median ms':>12}{'min ms':>10}{'first ms':>11}")
+    for label, med in sorted(result["median_s"].items(), key=lambda kv: kv[1]):
+        print(
+            f"{label:<22}{med * 1e3:>12.1f}{result['min_s'][label] * 1e3:>10.1f}"
+            f"{result['first_call_s'][label] * 1e3:>11.1f}"
+        )
+    best = result["fastest_icem"]
+    print(
+        f"speed-up of {best} over torchrl CEMPlanner: {result['speedup_vs_cem']:.2f}x (target >= 2x)"
+    )
+    print(
+        f"speed-up of icem eager over torchrl CEMPlanner: {result['speedup_eager_vs_cem']:.2f}x"
+    )
+    if "speedup_vs_scatter" in result:
+        print(
+            f"speed-up of {best} over the scatter GNN: {result['speedup_vs_scatter']:.2f}x (target >= 5x)"
+        )
+    print(
+        f"matmul work per call: {result['matmul_gflop_per_call']:.1f} GFLOP; fp32 peak "
+        f"{result['peak_gflops']:.0f} GFLOP/s ({result['peak_source']})"
+    )
+    diffs = ", ".join(
+        f"{k}: {v:.1e}" for k, v in result["first_action_max_abs_diff_vs_eager"].items()
+    )
+    print(f"first planned action, max |diff| vs icem eager (same seed): {diffs}")
+    for label, g in result["achieved_gflops"].items():
+        print(
+            f"  {label:<20} {g:7.1f} GFLOP/s = {100 * result['fraction_of_peak'][label]:5.1f} % of peak (target >= 50 %)"
+        )
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch.set_num_threads (default 1)"
+    )
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS)
+    )
+    parser.add_argument(
+        "--no-compile", action="store_true", help="skip the compiled variant"
+    )
+    parser.add_argument(
+        "--json", type=Path, default=None, help="also write the results here"
+    )
+    args = parser.parse_args(argv)
+    from _common import set_threads  # noqa: PLC0415
+
+    set_threads(args.threads)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    results = []
+    for name in args.settings:
+        result = bench_setting(name, args.threads, args.repeats, not args.no_compile)
+        _print(result)
+        results.append(result)
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""Episode scores of the zero-shot tasks, from the per-step solved fraction.
+
+The envs report ``("next", "success")``, the fraction of objects solved at each
+step. How a whole episode is scored depends on the task (``environments.md``
+§2.9, the original's evaluation notebook):
+
+- ``"final"`` (push, throw, flip): the solved fraction at the last step;
+- ``"sustained"`` (pick & place): the largest fraction held on more than
+  ``stable_steps`` consecutive steps;
+- ``"max"`` (stack, multitower): the episode maximum. The CONSTRUCTION env
+  already reports stacking success as 1.0 only once the towers have stood for
+  more than ``stable_steps`` steps, so this is 1 exactly when they stood stably.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+EpisodeScoring = Literal["final", "sustained", "max"]
+
+TASK_SCORING: dict[str, EpisodeScoring] = {
+    "push": "final",
+    "throw": "final",
+    "flip": "final",
+    "pick_and_place": "sustained",
+    "stack": "max",
+    "multitower": "max",
+}
+
+
+def _sustained(success: torch.Tensor, window: int) -> torch.Tensor:
+    """Largest value reached on ``window`` consecutive steps, per episode ``[..., T]``."""
+    if success.shape[-1] < window:
+        return torch.zeros(success.shape[:-1], dtype=success.dtype, device=success.device)
+    return success.unfold(-1, window, 1).amin(-1).amax(-1)
+
+
+def episode_score(
+    success: torch.Tensor, scoring: EpisodeScoring, *, stable_steps: int = 5
+) -> torch.Tensor:
+    """Score episodes from their per-step solved fraction.
+
+    Args:
+        success: solved fraction per step, ``[..., T]`` or ``[..., T, 1]``.
+        scoring: ``"final"``, ``"sustained"`` or ``"max"`` (see module doc).
+        stable_steps: a value counts as sustained when it holds on more than
+            this many consecutive steps (the original's ``stable_T`` = 5).
+
+    Returns:
+        The score per episode, ``[...]``.
+
+    Examples:
+        >>> import torch
+        >>> s = torch.tensor([0.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.0, 0.5])
+        >>> episode_score(s, "final").item(), episode_score(s, "sustained").item()
+        (0.5, 0.5)
+        >>> episode_score(s, "max").item()
+        1.0
+    """
+    if success.dim() >= 2 and success.shape[-1] == 1:
+        success = success.squeeze(-1)
+    if success.shape[-1] == 0:
+        raise ValueError("episode_score: the episode has no steps")
+    window = stable_steps + 1
+    if scoring == "final":
+        return success[..., -1]
+    if scoring == "sustained":
+        return _sustained(success, window)
+    if scoring == "max":
+        return success.amax(-1)
+    raise ValueError(f"unknown scoring {scoring!r}; expected one of 'final', 'sustained', 'max'")
+
+
+__all__ = ["TASK_SCORING", "EpisodeScoring", "episode_score"]

@@ -1,0 +1,247 @@
+"""Shared machinery of the ensemble transition models (normalisers, layouts, deltas)."""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import torch
+from torch import nn
+
+from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
+from ceeus_torchrl.models.normalizer import RunningNormalizer
+
+__all__ = ["EnsembleDynamicsNet", "transition_in_keys"]
+
+
+def transition_in_keys(static_dim: int) -> list:
+    """The contract's ``in_keys`` of a transition model (static only when present)."""
+    keys: list = [AGENT_OBS, OBJECTS_OBS]
+    if static_dim > 0:
+        keys.append(OBJECTS_STATIC)
+    keys.append(ACTION)
+    return keys
+
+
+class EnsembleDynamicsNet(nn.Module, abc.ABC):
+    """Base of the tensor-level transition nets: raw state in, raw next state out.
+
+    Holds the six normalisers of method.md §4 (agent, object-dynamic and
+    object-static inputs, action, agent-delta and object-delta targets; the
+    object ones pooled over objects) and the layout handling. Subclasses
+    implement :meth:`_core`, which maps normalised member-first inputs to
+    normalised deltas.
+
+    ``forward(agent, objects, [static,] action)`` takes the contract's
+    imagination layout: agent ``[*B, E, d_agent]``, objects ``[*B, E, N, d_obj]``,
+    static ``[*B, E, N, d_static]`` or ``[*B, N, d_static]`` (only when
+    ``static_dim > 0``), action ``[*B, A]`` (shared by all members) or
+    ``[*B, E, A]`` (per member). It returns the predicted next agent and
+    object states in the same layout.
+    """
+
+    def __init__(
+        self,
+        agent_dim: int,
+        object_dim: int,
+        action_dim: int,
+        static_dim: int,
+        ensemble_size: int,
+        *,
+        normalizer_count_init: int = 0,
+        normalizer_ddof: int = 0,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("agent_dim", agent_dim),
+            ("object_dim", object_dim),
+            ("action_dim", action_dim),
+            ("ensemble_size", ensemble_size),
+        ):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if static_dim < 0:
+            raise ValueError(f"static_dim must be >= 0, got {static_dim}")
+        self.agent_dim = int(agent_dim)
+        self.object_dim = int(object_dim)
+        self.action_dim = int(action_dim)
+        self.static_dim = int(static_dim)
+        self.ensemble_size = int(ensemble_size)
+        kw = {"count_init": normalizer_count_init, "ddof": normalizer_ddof}
+        self.agent_norm = RunningNormalizer(agent_dim, **kw)
+        self.object_norm = RunningNormalizer(object_dim, **kw)
+        self.static_norm = RunningNormalizer(static_dim, **kw) if static_dim else None
+        self.action_norm = RunningNormalizer(action_dim, **kw)
+        self.agent_delta_norm = RunningNormalizer(agent_dim, **kw)
+        self.object_delta_norm = RunningNormalizer(object_dim, **kw)
+        self.config: dict[str, Any] = {}
+
+    # ----------------------------------------------------------- normalisers
+    def normalizers(self) -> dict[str, RunningNormalizer]:
+        """The normalisers by name (``static`` only when ``static_dim > 0``)."""
+        out = {
+            "agent": self.agent_norm,
+            "objects": self.object_norm,
+            "action": self.action_norm,
+            "agent_delta": self.agent_delta_norm,
+            "objects_delta": self.object_delta_norm,
+        }
+        if self.static_norm is not None:
+            out["static"] = self.static_norm
+        return out
+
+    @torch.no_grad()
+    def update_normalizers(
+        self,
+        agent: torch.Tensor,
+        objects: torch.Tensor,
+        static: torch.Tensor | None,
+        action: torch.Tensor,
+        next_agent: torch.Tensor,
+        next_objects: torch.Tensor,
+    ) -> None:
+        """Merge a chunk of real transitions (any leading dims) into all normalisers."""
+        self.agent_norm.update(agent)
+        self.object_norm.update(objects)
+        if self.static_norm is not None:
+            if static is None:
+                raise ValueError("static_dim > 0 but no static features were given")
+            self.static_norm.update(static)
+        self.action_norm.update(action)
+        self.agent_delta_norm.update(next_agent - agent)
+        self.object_delta_norm.update(next_objects - objects)
+
+    def reset_normalizers(self) -> None:
+        """Forget all normaliser statistics."""
+        for norm in self.normalizers().values():
+            norm.reset()
+
+    def normalized_targets(
+        self,
+        agent: torch.Tensor,
+        objects: torch.Tensor,
+        next_agent: torch.Tensor,
+        next_objects: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised delta targets of real transitions."""
+        return (
+            self.agent_delta_norm.normalize(next_agent - agent),
+            self.object_delta_norm.normalize(next_objects - objects),
+        )
+
+    # --------------------------------------------------------------- forward
+    @abc.abstractmethod
+    def _core(
+        self,
+        g: torch.Tensor,
+        x: torch.Tensor,
+        s: torch.Tensor | None,
+        a: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised member-first inputs -> normalised deltas.
+
+        Args:
+            g: agent ``[E, M, d_agent]``.
+            x: object dynamic state ``[E, M, N, d_obj]``.
+            s: static features ``[E, M, N, d_static]`` or ``None``.
+            a: action ``[E, M, A]``.
+        """
+
+    def _check_num_objects(self, num_objects: int) -> None:
+        """Hook for models with a fixed object count."""
+
+    def predict_normalized_deltas(
+        self,
+        agent: torch.Tensor,
+        objects: torch.Tensor,
+        static: torch.Tensor | None,
+        action: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw member-first inputs ``[E, M, ...]`` -> normalised delta predictions.
+
+        This is the training entry point (targets from :meth:`normalized_targets`).
+        """
+        self._check_num_objects(objects.shape[-2])
+        g = self.agent_norm.normalize(agent)
+        x = self.object_norm.normalize(objects)
+        s = None if self.static_norm is None else self.static_norm.normalize(static)
+        a = self.action_norm.normalize(action)
+        return self._core(g, x, s, a)
+
+    def forward(
+        self, agent: torch.Tensor, objects: torch.Tensor, *rest: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predict the next agent and object state (contract layout, see class doc)."""
+        want = 2 if self.static_dim else 1
+        if len(rest) != want:
+            names = (
+                "(agent, objects, static, action)"
+                if self.static_dim
+                else "(agent, objects, action)"
+            )
+            raise ValueError(
+                f"{type(self).__name__} expects {names}, got {2 + len(rest)} tensors"
+            )
+        static = rest[0] if self.static_dim else None
+        action = rest[-1]
+        e, da, do = self.ensemble_size, self.agent_dim, self.object_dim
+        if agent.dim() < 2 or agent.shape[-2] != e or agent.shape[-1] != da:
+            raise ValueError(
+                f"agent must be [*B, E={e}, {da}], got shape {tuple(agent.shape)}"
+            )
+        batch = agent.shape[:-2]
+        nb = len(batch)
+        if (
+            objects.dim() != nb + 3
+            or objects.shape[: nb + 1] != agent.shape[:-1]
+            or objects.shape[-1] != do
+        ):
+            raise ValueError(
+                f"objects must be [*B, E, N, {do}] with *B, E = {tuple(agent.shape[:-1])}, "
+                f"got shape {tuple(objects.shape)}"
+            )
+        n = objects.shape[-2]
+        g = agent.movedim(-2, 0).reshape(e, -1, da)
+        m = g.shape[1]
+        x = objects.movedim(-3, 0).reshape(e, m, n, do)
+        s = None
+        if static is not None:
+            if static.dim() == objects.dim():
+                s = static.movedim(-3, 0).reshape(e, m, n, self.static_dim)
+            elif static.dim() == objects.dim() - 1:
+                s = static.reshape(1, m, n, self.static_dim).expand(
+                    e, m, n, self.static_dim
+                )
+            else:
+                raise ValueError(
+                    f"static must be [*B, E, N, {self.static_dim}] or [*B, N, {self.static_dim}], "
+                    f"got shape {tuple(static.shape)}"
+                )
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"action must end in {self.action_dim}, got shape {tuple(action.shape)}"
+            )
+        if action.dim() == agent.dim() - 1:
+            if action.shape[:-1] != batch:
+                raise ValueError(
+                    f"shared action must be [*B={tuple(batch)}, A], got {tuple(action.shape)}"
+                )
+            a = action.reshape(1, m, self.action_dim).expand(e, m, self.action_dim)
+        elif action.dim() == agent.dim():
+            if action.shape[:-1] != agent.shape[:-1]:
+                raise ValueError(
+                    f"per-member action must be [*B, E, A], got {tuple(action.shape)}"
+                )
+            a = action.movedim(-2, 0).reshape(e, m, self.action_dim)
+        else:
+            raise ValueError(
+                f"action must be [*B, A] or [*B, E, A] for agent {tuple(agent.shape)}, "
+                f"got {tuple(action.shape)}"
+            )
+        dg, dx = self.predict_normalized_deltas(g, x, s, a)
+        next_g = g + self.agent_delta_norm.denormalize(dg)
+        next_x = x + self.object_delta_norm.denormalize(dx)
+        return (
+            next_g.view(e, *batch, da).movedim(0, -2),
+            next_x.view(e, *batch, n, do).movedim(0, -3),
+        )

@@ -1,0 +1,131 @@
+"""Saving and loading world models with their normalisers and optimiser state."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ceeus_torchrl.models.gnn import GNNEnsemble
+from ceeus_torchrl.models.mlp import MLPEnsemble
+from ceeus_torchrl.models.training import EnsembleTrainer
+
+__all__ = ["build_world_model", "load_world_model", "save_world_model"]
+
+FORMAT = "ceeus_torchrl.world_model/1"
+_CLASSES = {"GNNEnsemble": GNNEnsemble, "MLPEnsemble": MLPEnsemble}
+
+
+def build_world_model(config: Mapping[str, Any]) -> GNNEnsemble | MLPEnsemble:
+    """Build a fresh model from an architecture config (``model.config``)."""
+    kwargs = dict(config)
+    name = kwargs.pop("class", None)
+    if name not in _CLASSES:
+        raise ValueError(
+            f"unknown world-model class {name!r}; known: {sorted(_CLASSES)}"
+        )
+    return _CLASSES[name](**kwargs)
+
+
+def save_world_model(
+    path: str | os.PathLike,
+    model: GNNEnsemble | MLPEnsemble,
+    trainer: EnsembleTrainer | None = None,
+    *,
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write model weights + normalisers (+ trainer/optimiser state) atomically.
+
+    The file is a dict of state_dicts plus the architecture config, loadable
+    with ``torch.load(weights_only=True)``; it is written to a temporary file
+    in the same folder and moved into place with ``os.replace``.
+
+    Args:
+        path: destination file.
+        model: the ensemble (its normalisers are buffers of its state_dict).
+        trainer: optionally its trainer (optimiser state, shuffling RNG, counters).
+        extra: optional small picklable-free metadata (numbers, strings, tensors).
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload: dict[str, Any] = {
+        "format": FORMAT,
+        "config": model.config,
+        "model": model.state_dict(),
+        "trainer": None if trainer is None else trainer.state_dict(),
+        "extra": dict(extra) if extra else {},
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_world_model(
+    path: str | os.PathLike,
+    model: GNNEnsemble | MLPEnsemble | None = None,
+    trainer: EnsembleTrainer | None = None,
+    *,
+    map_location: str | torch.device | None = "cpu",
+) -> GNNEnsemble | MLPEnsemble:
+    """Load a checkpoint written by :func:`save_world_model`.
+
+    Args:
+        path: the checkpoint file.
+        model: a model to load into; its architecture must match the saved one
+            (``ValueError`` naming the differing fields otherwise). ``None``
+            builds one from the saved config.
+        trainer: optionally a trainer (of ``model``) to restore.
+        map_location: as for ``torch.load``.
+
+    Returns:
+        The loaded model. The checkpoint's ``extra`` dict is its ``checkpoint_extra`` attribute.
+    """
+    payload = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a ceeus_torchrl world-model checkpoint")
+    config = payload["config"]
+    if model is None:
+        model = build_world_model(config)
+    else:
+        current = model.config
+        diff = sorted(
+            k for k in set(config) | set(current) if config.get(k) != current.get(k)
+        )
+        if diff:
+            detail = ", ".join(
+                f"{k}: saved {config.get(k)!r} vs model {current.get(k)!r}"
+                for k in diff
+            )
+            raise ValueError(
+                f"{path}: checkpoint architecture differs from the model ({detail})"
+            )
+    model.load_state_dict(payload["model"])
+    if trainer is not None:
+        if payload["trainer"] is None:
+            raise ValueError(f"{path}: the checkpoint holds no trainer state")
+        if trainer.net is not _unwrap(model):
+            raise ValueError(
+                "load_world_model: the trainer does not train the given model"
+            )
+        trainer.load_state_dict(payload["trainer"])
+    model.checkpoint_extra = payload.get("extra", {})
+    return model
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return getattr(model, "module", model)

@@ -1,0 +1,248 @@
+"""Batched-ensemble layers: every weight carries a leading member dim ``E``.
+
+The whole ensemble runs as one batched matmul per layer (``torch.baddbmm``),
+with no Python loop over members. Inputs are laid out ``[E, *, in]``: the
+member dim first, any number of middle dims, features last.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = [
+    "INIT_MODES",
+    "EnsembleLayerNorm",
+    "EnsembleLinear",
+    "EnsembleMLP",
+    "ensemble_init_",
+]
+
+INIT_MODES = ("truncated_normal", "original_untruncated")
+"""Weight initialisations: a real truncated normal, or the original's untruncated one."""
+
+
+def ensemble_init_(
+    weight: torch.Tensor, init: str = "truncated_normal"
+) -> torch.Tensor:
+    """Initialise an ensemble weight ``[E, in, out]`` in place.
+
+    Each member gets ``N(0, s^2)`` with ``s = 1 / (2 sqrt(fan_in))``.
+    ``"truncated_normal"`` (default, the paper) redraws values beyond ``2 s``;
+    ``"original_untruncated"`` reproduces the original code, whose truncation
+    never took effect (method.md D10).
+
+    Args:
+        weight: tensor of shape ``[E, fan_in, fan_out]``.
+        init: one of :data:`INIT_MODES`.
+
+    Returns:
+        ``weight``, initialised.
+    """
+    if init not in INIT_MODES:
+        raise ValueError(f"init must be one of {INIT_MODES}, got {init!r}")
+    if weight.dim() != 3:
+        raise ValueError(
+            f"expected an [E, in, out] weight, got shape {tuple(weight.shape)}"
+        )
+    std = 1.0 / (2.0 * math.sqrt(weight.shape[1]))
+    with torch.no_grad():
+        if init == "truncated_normal":
+            nn.init.trunc_normal_(weight, mean=0.0, std=std, a=-2.0 * std, b=2.0 * std)
+        else:
+            weight.normal_(0.0, std)
+    return weight
+
+
+class EnsembleLinear(nn.Module):
+    """``E`` independent linear layers applied with one batched matmul.
+
+    Args:
+        in_features: input width.
+        out_features: output width.
+        ensemble_size: number of members ``E``.
+        bias: whether to learn a bias ``[E, out]`` (initialised to 0).
+        init: weight initialisation, one of :data:`INIT_MODES`.
+
+    Examples:
+        >>> layer = EnsembleLinear(3, 4, ensemble_size=5)
+        >>> layer(torch.randn(5, 7, 3)).shape
+        torch.Size([5, 7, 4])
+        >>> layer(torch.randn(5, 2, 7, 3)).shape
+        torch.Size([5, 2, 7, 4])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        ensemble_size: int,
+        *,
+        bias: bool = True,
+        init: str = "truncated_normal",
+    ) -> None:
+        super().__init__()
+        self.in_features = int(in_features)
+        self.out_features = int(out_features)
+        self.ensemble_size = int(ensemble_size)
+        self.init = init
+        self.weight = nn.Parameter(
+            torch.empty(ensemble_size, in_features, out_features)
+        )
+        if bias:
+            self.bias = nn.Parameter(torch.zeros(ensemble_size, out_features))
+        else:
+            self.register_parameter("bias", None)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Redraw the weights and zero the bias."""
+        ensemble_init_(self.weight, self.init)
+        if self.bias is not None:
+            with torch.no_grad():
+                self.bias.zero_()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply member ``e``'s layer to ``x[e]``; ``x`` is ``[E, *, in]``."""
+        shape = x.shape
+        flat = x.reshape(shape[0], -1, shape[-1])
+        if self.bias is None:
+            out = torch.bmm(flat, self.weight)
+        else:
+            out = torch.baddbmm(self.bias.unsqueeze(1), flat, self.weight)
+        return out.view(*shape[:-1], self.out_features)
+
+    def extra_repr(self) -> str:
+        return (
+            f"in_features={self.in_features}, out_features={self.out_features}, "
+            f"ensemble_size={self.ensemble_size}, bias={self.bias is not None}"
+        )
+
+
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the last dim with a per-member affine ``gamma, beta [E, dim]``.
+
+    Args:
+        dim: normalised (last) dim.
+        ensemble_size: number of members ``E``.
+        eps: LayerNorm epsilon.
+
+    Examples:
+        >>> norm = EnsembleLayerNorm(4, ensemble_size=5)
+        >>> norm(torch.randn(5, 3, 2, 4)).shape
+        torch.Size([5, 3, 2, 4])
+    """
+
+    def __init__(self, dim: int, ensemble_size: int, *, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.dim = int(dim)
+        self.eps = float(eps)
+        self.weight = nn.Parameter(torch.ones(ensemble_size, dim))
+        self.bias = nn.Parameter(torch.zeros(ensemble_size, dim))
+        # A unit weight selects ATen's faster affine CPU kernel (measured 1.7x over weight=None).
+        self.register_buffer("_unit", torch.ones(dim), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalise ``x`` (``[E, *, dim]``) and apply member ``e``'s affine to ``x[e]``."""
+        y = torch.nn.functional.layer_norm(x, (self.dim,), self._unit, None, self.eps)
+        view = (x.shape[0],) + (1,) * (x.dim() - 2) + (self.dim,)
+        return torch.addcmul(self.bias.view(view), y, self.weight.view(view))
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}, ensemble_size={self.weight.shape[0]}, eps={self.eps}"
+
+
+_ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
+
+
+class EnsembleMLP(nn.Module):
+    """Ensemble MLP: ``num_layers`` hidden blocks ``Linear -> [LayerNorm] -> act``, then a Linear.
+
+    The output layer has no norm and no activation. The hidden chain is also
+    exposed piecewise (:meth:`hidden_from_preactivation`), which the factored
+    GNN uses to run the first and last layers at node level.
+
+    Args:
+        in_features: input width.
+        hidden: width of every hidden layer.
+        out_features: output width.
+        num_layers: number of hidden layers (>= 1).
+        ensemble_size: number of members ``E``.
+        activation: ``"relu"``, ``"silu"`` or ``"tanh"``.
+        layer_norm: whether each hidden layer has a LayerNorm before the activation.
+        init: weight initialisation, one of :data:`INIT_MODES`.
+        layer_norm_eps: LayerNorm epsilon.
+
+    Examples:
+        >>> mlp = EnsembleMLP(6, 16, 2, num_layers=2, ensemble_size=3)
+        >>> mlp(torch.randn(3, 10, 6)).shape
+        torch.Size([3, 10, 2])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden: int,
+        out_features: int,
+        *,
+        num_layers: int = 2,
+        ensemble_size: int = 5,
+        activation: str = "relu",
+        layer_norm: bool = True,
+        init: str = "truncated_normal",
+        layer_norm_eps: float = 1e-5,
+    ) -> None:
+        super().__init__()
+        if num_layers < 1:
+            raise ValueError(f"num_layers must be >= 1, got {num_layers}")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        widths: Sequence[int] = [in_features] + [hidden] * num_layers + [out_features]
+        self.linears = nn.ModuleList(
+            EnsembleLinear(widths[i], widths[i + 1], ensemble_size, init=init)
+            for i in range(num_layers + 1)
+        )
+        if layer_norm:
+            self.norms = nn.ModuleList(
+                EnsembleLayerNorm(hidden, ensemble_size, eps=layer_norm_eps)
+                for _ in range(num_layers)
+            )
+        else:
+            self.norms = nn.ModuleList()
+        self.act = _ACTIVATIONS[activation]()
+        self.num_layers = int(num_layers)
+
+    @property
+    def first(self) -> EnsembleLinear:
+        """The input layer."""
+        return self.linears[0]
+
+    @property
+    def last(self) -> EnsembleLinear:
+        """The output layer (no norm, no activation)."""
+        return self.linears[-1]
+
+    def _block(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        fresh = i > 0
+        if len(self.norms):
+            x = self.norms[i](x)
+            fresh = True
+        if fresh and not torch.is_grad_enabled() and isinstance(self.act, nn.ReLU):
+            return torch.relu_(x)  # x is an intermediate of this MLP: in place is safe
+        return self.act(x)
+
+    def hidden_from_preactivation(self, pre: torch.Tensor) -> torch.Tensor:
+        """Run the chain from the first layer's pre-activation to the last hidden state."""
+        h = self._block(0, pre)
+        for i in range(1, self.num_layers):
+            h = self._block(i, self.linears[i](h))
+        return h
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply the MLP to ``x`` of shape ``[E, *, in]``."""
+        return self.last(self.hidden_from_preactivation(self.first(x)))

@@ -1,0 +1,464 @@
+"""Fitting an ensemble world model on a replay buffer of real transitions (method.md §5).
+
+**Transition layout** (TorchRL collector layout): every item of the buffer is
+one real transition with root entries ``("agent", "observation")``,
+``("objects", "observation")``, ``("objects", "static")`` (when the model has
+static features) and ``"action"``, and the successor state under
+``("next", "agent", "observation")`` and ``("next", "objects", "observation")``.
+This is what ``Collector`` batches hold, so ``buffer.extend(batch.reshape(-1))``
+is all a free-play loop needs. Other entries are ignored. All transitions of
+one buffer must have the same object count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import ReplayBuffer
+
+from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
+from ceeus_torchrl.models._base import EnsembleDynamicsNet
+
+__all__ = [
+    "TRAINING_PRESETS",
+    "EnsembleTrainer",
+    "TrainResult",
+    "Transitions",
+    "read_transitions",
+]
+
+TRAINING_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
+    ("gnn", "playground"): {
+        "lr": 1e-4,
+        "weight_decay": 5e-5,
+        "batch_size": 125,
+        "epochs": 25,
+    },
+    ("gnn", "construction"): {
+        "lr": 1e-5,
+        "weight_decay": 1e-3,
+        "batch_size": 125,
+        "epochs": 25,
+    },
+    ("mlp", "playground"): {
+        "lr": 1e-4,
+        "weight_decay": 5e-5,
+        "batch_size": 128,
+        "epochs": 50,
+    },
+    ("mlp", "construction"): {
+        "lr": 1e-4,
+        "weight_decay": 5e-5,
+        "batch_size": 256,
+        "epochs": 50,
+    },
+}
+"""Paper settings (Tables S2/S7) keyed by ``(model kind, env)``; Adam eps is 1e-4 throughout."""
+
+NORMALIZER_MODES = ("running", "full_buffer")
+
+
+@dataclass
+class Transitions:
+    """Real transitions as flat tensors (leading dim ``T``)."""
+
+    agent: torch.Tensor
+    objects: torch.Tensor
+    static: torch.Tensor | None
+    action: torch.Tensor
+    next_agent: torch.Tensor
+    next_objects: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.agent.shape[0]
+
+    def slice(self, start: int, stop: int | None = None) -> Transitions:
+        """Transitions ``[start:stop]``."""
+        sl = slice(start, stop)
+        return Transitions(
+            self.agent[sl],
+            self.objects[sl],
+            None if self.static is None else self.static[sl],
+            self.action[sl],
+            self.next_agent[sl],
+            self.next_objects[sl],
+        )
+
+    def index(self, idx: torch.Tensor) -> Transitions:
+        """Transitions at an index tensor of any shape (e.g. ``[E, batch]``)."""
+        return Transitions(
+            self.agent[idx],
+            self.objects[idx],
+            None if self.static is None else self.static[idx],
+            self.action[idx],
+            self.next_agent[idx],
+            self.next_objects[idx],
+        )
+
+
+def _get(td: TensorDictBase, key, what: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{what}: the transitions lack {key!r}; expected the collector layout "
+            "(root state keys + 'action', and ('next', state keys))"
+        )
+    return value
+
+
+def read_transitions(
+    data: ReplayBuffer | TensorDictBase,
+    *,
+    static: bool,
+    device: torch.device | str | None = None,
+) -> Transitions:
+    """Read all transitions of a replay buffer (or a TensorDict) in the collector layout.
+
+    Args:
+        data: a TorchRL replay buffer, or a TensorDict of transitions; any
+            batch dims are flattened in storage order.
+        static: whether to read ``("objects", "static")``.
+        device: where to put the tensors (default: where they are).
+
+    Returns:
+        The flattened :class:`Transitions`.
+    """
+    if isinstance(data, ReplayBuffer):
+        if len(data) == 0:
+            raise ValueError("the replay buffer is empty")
+        td = data[:]
+    elif isinstance(data, TensorDictBase):
+        td = data
+    else:
+        raise TypeError(
+            f"expected a ReplayBuffer or a TensorDict, got {type(data).__name__}"
+        )
+    nb = td.batch_dims
+    if nb == 0:
+        raise ValueError("the transitions need at least one batch dim")
+
+    def flat(key, trailing: int) -> torch.Tensor:
+        value = _get(td, key, "read_transitions")
+        value = value.reshape(-1, *value.shape[value.dim() - trailing :])
+        return value.to(device) if device is not None else value
+
+    return Transitions(
+        agent=flat(AGENT_OBS, 1),
+        objects=flat(OBJECTS_OBS, 2),
+        static=flat(OBJECTS_STATIC, 2) if static else None,
+        action=flat(ACTION, 1),
+        next_agent=flat(("next", *AGENT_OBS), 1),
+        next_objects=flat(("next", *OBJECTS_OBS), 2),
+    )
+
+
+@dataclass
+class TrainResult:
+    """Result of one :meth:`EnsembleTrainer.fit` call (losses in normalised space).
+
+    Attributes:
+        train_loss: ``[E]`` per-member mean training loss over the last epoch.
+        train_loss_per_epoch: ``[epochs, E]``.
+        held_out_loss: ``[E]`` per-member loss on the held-out data after training.
+        held_out_loss_per_epoch: ``[epochs, E]`` when requested.
+        num_transitions: transitions trained on.
+        num_steps: gradient steps taken.
+    """
+
+    train_loss: torch.Tensor
+    train_loss_per_epoch: torch.Tensor
+    held_out_loss: torch.Tensor | None
+    held_out_loss_per_epoch: torch.Tensor | None
+    num_transitions: int
+    num_steps: int
+
+
+def _net(model: nn.Module) -> EnsembleDynamicsNet:
+    net = model.module if isinstance(model, TensorDictModuleBase) else model
+    if not isinstance(net, EnsembleDynamicsNet):
+        raise TypeError(
+            f"expected a GNNEnsemble/MLPEnsemble (or their .module), got {type(model).__name__}"
+        )
+    return net
+
+
+class EnsembleTrainer:
+    """Trains an ensemble transition model on all real data, as CEE-US does.
+
+    Each :meth:`fit` call first updates the normalisers with the data not seen
+    before (``normalizer_mode="running"``) or recomputes them on the whole
+    buffer (``"full_buffer"``), then runs ``epochs`` epochs over ALL
+    transitions, every member with its own random permutation, in batches of
+    ``[E, batch_size]`` (the last batch may be short). The loss is the MSE in
+    normalised space, averaged over the batch and all output dims (agent dims
+    and every object's dynamic dims, equally weighted) per member, summed
+    over members. The Adam optimiser (eps 1e-4, coupled L2 weight decay) and
+    its state persist across calls; the buffer may grow between calls.
+
+    Args:
+        model: a :class:`~ceeus_torchrl.models.GNNEnsemble` or
+            :class:`~ceeus_torchrl.models.MLPEnsemble` (or its ``.module``).
+        lr: learning rate (PLAYGROUND 1e-4, CONSTRUCTION 1e-5).
+        weight_decay: coupled L2 weight decay (PLAYGROUND 5e-5, CONSTRUCTION 1e-3).
+        batch_size: transitions per member per step.
+        epochs: epochs per :meth:`fit` call.
+        adam_eps: Adam epsilon.
+        normalizer_mode: ``"running"`` (exact running statistics; needs an
+            append-only buffer) or ``"full_buffer"``.
+        seed: seed of the trainer's own shuffling generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from ceeus_torchrl.models import GNNEnsemble
+        >>> model = GNNEnsemble(agent_dim=2, object_dim=3, action_dim=2, hidden=8)
+        >>> T = 64
+        >>> data = TensorDict({
+        ...     ("agent", "observation"): torch.randn(T, 2),
+        ...     ("objects", "observation"): torch.randn(T, 3, 3),
+        ...     "action": torch.rand(T, 2),
+        ...     ("next", "agent", "observation"): torch.randn(T, 2),
+        ...     ("next", "objects", "observation"): torch.randn(T, 3, 3),
+        ... }, [T])
+        >>> trainer = EnsembleTrainer(model, epochs=2, batch_size=16, seed=0)
+        >>> trainer.fit(data).train_loss.shape
+        torch.Size([5])
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        lr: float = 1e-4,
+        weight_decay: float = 5e-5,
+        batch_size: int = 125,
+        epochs: int = 25,
+        adam_eps: float = 1e-4,
+        normalizer_mode: str = "running",
+        seed: int | None = None,
+    ) -> None:
+        if normalizer_mode not in NORMALIZER_MODES:
+            raise ValueError(
+                f"normalizer_mode must be one of {NORMALIZER_MODES}, got {normalizer_mode!r}"
+            )
+        if batch_size < 1 or epochs < 0:
+            raise ValueError(
+                f"batch_size must be >= 1 and epochs >= 0, got {batch_size}, {epochs}"
+            )
+        self.model = model
+        self.net = _net(model)
+        self.batch_size = int(batch_size)
+        self.epochs = int(epochs)
+        self.normalizer_mode = normalizer_mode
+        self.hparams = {
+            "lr": float(lr),
+            "weight_decay": float(weight_decay),
+            "batch_size": int(batch_size),
+            "epochs": int(epochs),
+            "adam_eps": float(adam_eps),
+            "normalizer_mode": normalizer_mode,
+        }
+        self.optimizer = torch.optim.Adam(
+            self.net.parameters(), lr=lr, eps=adam_eps, weight_decay=weight_decay
+        )
+        self.generator = torch.Generator()
+        if seed is None:
+            self.generator.seed()
+        else:
+            self.generator.manual_seed(int(seed))
+        self.seen = 0
+        self.total_steps = 0
+
+    @classmethod
+    def preset(cls, model: nn.Module, env: str, **overrides: Any) -> EnsembleTrainer:
+        """A trainer with the paper's settings for ``model``'s kind on ``env``.
+
+        Args:
+            model: the ensemble to train (its class picks ``"gnn"`` or ``"mlp"``).
+            env: ``"playground"`` or ``"construction"``.
+            **overrides: any constructor argument.
+        """
+        kind = _net(model).config.get("class", "").replace("Ensemble", "").lower()
+        key = (kind, env)
+        if key not in TRAINING_PRESETS:
+            raise ValueError(
+                f"no training preset for {key}; known: {sorted(TRAINING_PRESETS)}"
+            )
+        return cls(model, **{**TRAINING_PRESETS[key], **overrides})
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    # --------------------------------------------------------------- losses
+    def _member_losses(self, batch: Transitions) -> torch.Tensor:
+        """Per-member normalised MSE ``[E]`` of a member-first batch ``[E, b, ...]``."""
+        net = self.net
+        pg, px = net.predict_normalized_deltas(
+            batch.agent, batch.objects, batch.static, batch.action
+        )
+        tg, tx = net.normalized_targets(
+            batch.agent, batch.objects, batch.next_agent, batch.next_objects
+        )
+        dims = tg.shape[-1] + tx.shape[-2] * tx.shape[-1]
+        se = (pg - tg).square().sum(-1) + (px - tx).square().flatten(-2).sum(-1)
+        return se.mean(dim=-1) / dims
+
+    @torch.no_grad()
+    def evaluate(
+        self, data: ReplayBuffer | TensorDictBase | Transitions, *, chunk: int = 4096
+    ) -> torch.Tensor:
+        """Per-member one-step loss ``[E]`` (normalised MSE) on ``data``, every member on all of it."""
+        trans = data if isinstance(data, Transitions) else self._read(data)
+        e = self.net.ensemble_size
+        total = torch.zeros(e, device=self.device, dtype=torch.float64)
+        n = len(trans)
+        if n == 0:
+            raise ValueError("evaluate: no transitions")
+        for start in range(0, n, chunk):
+            part = trans.slice(start, start + chunk)
+            idx = torch.arange(len(part), device=self.device).expand(e, -1)
+            total += self._member_losses(part.index(idx)).double() * len(part)
+        return (total / n).float()
+
+    # -------------------------------------------------------------- training
+    def _read(self, data: ReplayBuffer | TensorDictBase) -> Transitions:
+        return read_transitions(
+            data, static=self.net.static_dim > 0, device=self.device
+        )
+
+    def update_normalizers(
+        self,
+        data: ReplayBuffer | TensorDictBase | Transitions,
+        *,
+        write_count: int | None = None,
+    ) -> None:
+        """Refresh the normalisers from ``data`` as ``normalizer_mode`` says."""
+        trans = data if isinstance(data, Transitions) else self._read(data)
+        net = self.net
+        if self.normalizer_mode == "full_buffer":
+            net.reset_normalizers()
+            new = trans
+        else:
+            if write_count is not None and write_count > len(trans):
+                raise ValueError(
+                    "the replay buffer has overwritten old transitions; running normaliser "
+                    "statistics need an append-only buffer (use normalizer_mode='full_buffer')"
+                )
+            if len(trans) < self.seen:
+                raise ValueError(
+                    f"the data shrank ({len(trans)} < {self.seen} transitions already seen); "
+                    "running statistics need an append-only buffer (use normalizer_mode='full_buffer')"
+                )
+            new = trans.slice(self.seen)
+        if len(new):
+            net.update_normalizers(
+                new.agent,
+                new.objects,
+                new.static,
+                new.action,
+                new.next_agent,
+                new.next_objects,
+            )
+        self.seen = len(trans)
+
+    def fit(
+        self,
+        data: ReplayBuffer | TensorDictBase,
+        *,
+        held_out: ReplayBuffer | TensorDictBase | None = None,
+        epochs: int | None = None,
+        update_normalizers: bool = True,
+        held_out_every_epoch: bool = False,
+    ) -> TrainResult:
+        """Update the normalisers, then train ``epochs`` epochs on all of ``data``.
+
+        Args:
+            data: the replay buffer (or a TensorDict) of real transitions.
+            held_out: optional held-out transitions for the held-out loss.
+            epochs: overrides the trainer's ``epochs`` for this call.
+            update_normalizers: refresh the normalisers first (default).
+            held_out_every_epoch: also evaluate the held-out loss after each epoch.
+
+        Returns:
+            The per-member losses (:class:`TrainResult`).
+        """
+        trans = self._read(data)
+        if update_normalizers:
+            self.update_normalizers(
+                trans,
+                write_count=getattr(data, "write_count", None)
+                if isinstance(data, ReplayBuffer)
+                else None,
+            )
+        held = None if held_out is None else self._read(held_out)
+        epochs = self.epochs if epochs is None else int(epochs)
+        e, n, bs = self.net.ensemble_size, len(trans), self.batch_size
+        self.net.train()
+        per_epoch = torch.zeros(epochs, e)
+        held_per_epoch = (
+            torch.zeros(epochs, e)
+            if (held is not None and held_out_every_epoch)
+            else None
+        )
+        steps = 0
+        for epoch in range(epochs):
+            perms = (
+                torch.rand(e, n, generator=self.generator)
+                .argsort(dim=1)
+                .to(self.device)
+            )
+            acc = torch.zeros(e, device=self.device)
+            count = 0
+            for start in range(0, n, bs):
+                batch = trans.index(perms[:, start : start + bs])
+                losses = self._member_losses(batch)
+                self.optimizer.zero_grad(set_to_none=True)
+                losses.sum().backward()
+                self.optimizer.step()
+                acc += losses.detach()
+                count += 1
+                steps += 1
+            per_epoch[epoch] = (acc / max(count, 1)).cpu()
+            if held_per_epoch is not None:
+                held_per_epoch[epoch] = self.evaluate(held).cpu()
+        self.total_steps += steps
+        held_loss = None
+        if held is not None:
+            held_loss = (
+                held_per_epoch[-1]
+                if held_per_epoch is not None and epochs
+                else self.evaluate(held).cpu()
+            )
+        return TrainResult(
+            train_loss=per_epoch[-1] if epochs else torch.full((e,), float("nan")),
+            train_loss_per_epoch=per_epoch,
+            held_out_loss=held_loss,
+            held_out_loss_per_epoch=held_per_epoch,
+            num_transitions=n,
+            num_steps=steps,
+        )
+
+    # ---------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Optimiser state, shuffling generator, counters and hyperparameters."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "seen": int(self.seen),
+            "total_steps": int(self.total_steps),
+            "hparams": dict(self.hparams),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.seen = int(state["seen"])
+        self.total_steps = int(state.get("total_steps", 0))

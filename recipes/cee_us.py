@@ -1,0 +1,143 @@
+"""CEE-US free play (the intrinsic phase), top to bottom.
+
+Each iteration: a TorchRL ``Collector`` runs the iCEM planner, which plans
+inside the GNN ensemble for the actions its members disagree about most, in
+the real MuJoCo env; the transitions go to a memory-mapped replay buffer in the
+run directory; the ensemble is retrained on all data; interaction metrics,
+losses and timings are logged. Checkpoints are atomic and a stopped run
+resumes where its last checkpoint left it.
+
+    python recipes/cee_us.py env=construction               # paper settings
+    python recipes/cee_us.py env=playground budget=smoke    # minutes on a CPU
+    python recipes/cee_us.py output_dir=runs/x resume=true  # continue a run
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+from torchrl.collectors import Collector, RandomPolicy
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.record.loggers import get_logger
+
+import utils
+
+
+def validate(cfg: DictConfig) -> None:
+    utils.validate_common(cfg)
+    utils.validate_env(cfg.env)
+    for key in ("iterations", "episodes_per_iteration", "episode_length"):
+        utils.positive_int(cfg.env, key, "env.")
+    for key in ("checkpoint_every", "plot_every", "video_steps"):
+        utils.positive_int(cfg, key, "")
+    utils.validate_model(cfg.model)
+    utils.check(cfg.logger in ("csv", "tensorboard", "wandb"), "logger", cfg.logger,
+                "'csv', 'tensorboard' or 'wandb'")
+    utils.check(cfg.policy in ("icem", "random"), "policy", cfg.policy, "'icem' or 'random'")
+    utils.check(isinstance(cfg.heldout_episodes, int) and cfg.heldout_episodes >= 0,
+                "heldout_episodes", cfg.heldout_episodes, "an integer >= 0")
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="cee_us")
+def main(cfg: DictConfig) -> None:
+    validate(cfg)
+    run_dir = Path(cfg.output_dir).resolve()
+    resume = utils.find_resume_state(run_dir)
+    if cfg.resume and resume is None:
+        raise FileNotFoundError(f"resume=true but {run_dir} holds no checkpoint to resume from")
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    device = utils.resolve_device(cfg.device)
+    utils.seed_everything(cfg.seed)
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+
+    # Environment, world model, intrinsic reward, model env and planner.
+    env = utils.make_env(cfg.env, task="free_play", device=device, seed=cfg.seed)
+    model = utils.make_world_model(cfg.model, env).to(device)
+    trainer = utils.make_trainer(cfg.model, model, seed=cfg.seed)
+    reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
+    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed)
+
+    steps_per_iteration = cfg.env.episodes_per_iteration * cfg.env.episode_length
+    total_steps = cfg.env.iterations * steps_per_iteration
+    buffer = TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(total_steps, scratch_dir=run_dir / "buffer_storage")
+    )
+    heldout = utils.random_episodes(
+        cfg.env, cfg.heldout_episodes, device=device, seed=cfg.seed + 10_000
+    )
+
+    start_iteration, history, logger_state = 0, [], None
+    if resume is not None:
+        start_iteration, history, logger_state = utils.load_resume_state(
+            resume, model=model, trainer=trainer, planner=planner, env=env, buffer=buffer,
+            env_name=cfg.env.name,
+        )
+        utils.truncate_csv_logs(run_dir / "logs", start_iteration)
+    logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs",
+                        state_dict=logger_state)
+    if start_iteration == 0:
+        logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
+
+    # policy=random is the baseline for the interaction metrics: same loop, no planning.
+    policy = planner if cfg.policy == "icem" else RandomPolicy(env.full_action_spec)
+    planning = utils.ForwardTimer(planner)  # time inside the planner, through forward hooks
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=steps_per_iteration,
+        total_frames=(cfg.env.iterations - start_iteration) * steps_per_iteration,
+        device=device,
+    )
+    progress = tqdm(
+        total=cfg.env.iterations, initial=start_iteration, desc=f"CEE-US {cfg.env.name}"
+    )
+    iteration = start_iteration
+    t_collect = time.perf_counter()
+    for data in collector:
+        collect_time = time.perf_counter() - t_collect
+        plan_time = planning.pop()
+        buffer.extend(data.exclude("collector").reshape(-1).cpu())
+
+        t_train = time.perf_counter()
+        losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
+        train_time = time.perf_counter() - t_train
+
+        metrics = {
+            **utils.interaction_metrics(cfg.env.name, data),
+            **losses,
+            "time/planning": plan_time,
+            "time/simulation": collect_time - plan_time,
+            "time/training": train_time,
+            "buffer_size": len(buffer),
+        }
+        history.append({"iteration": iteration, **metrics})
+        for name, value in metrics.items():
+            logger.log_scalar(name, value, step=iteration)
+        iteration += 1
+        last = iteration == cfg.env.iterations
+        if last or iteration % cfg.checkpoint_every == 0:
+            utils.save_checkpoint(
+                run_dir, iteration, history=history, model=model, trainer=trainer,
+                planner=planner, env=env, buffer=buffer, env_name=cfg.env.name, logger=logger,
+            )
+        if last or iteration % cfg.plot_every == 0:
+            utils.plot_interaction(history, cfg.env.name, run_dir / "interaction_metrics.png")
+        progress.update(1)
+        progress.set_postfix(utils.short_postfix(metrics))
+        t_collect = time.perf_counter()
+    progress.close()
+    collector.shutdown()
+
+    if cfg.video:
+        utils.record_video(env, planner, cfg.video_steps, run_dir / "free_play.gif", logger)
+    env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,2 @@
+# @package _global_
+# The paper's budget: the env and model groups already hold it.

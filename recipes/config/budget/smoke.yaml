@@ -1,0 +1,18 @@
+# @package _global_
+# Every loop tiny: a whole run takes a few minutes on a laptop CPU.
+env:
+  episode_length: 10
+  episodes_per_iteration: 2
+  iterations: 2
+planner:
+  planning_horizon: 5
+  num_samples: 16
+  num_elites: 4
+  iterations: 2
+model:
+  train:
+    epochs: 2
+checkpoint_every: 1
+plot_every: 1
+heldout_episodes: 1
+video_steps: 10

@@ -1,0 +1,22 @@
+# @package _global_
+# Zero-shot stack (Table S4 on top of Table S3; counts and lengths of the original configs).
+task:
+  name: stack
+  env: construction
+  num_objects: 2
+  episode_length: 600
+  seed: 0          # the original leaves it unset
+planner:
+  planning_horizon: 30
+  num_samples: 128
+  num_elites: 10
+  iterations: 3
+  noise_beta: 3.5
+  init_std: 0.5
+  momentum: 0.1
+  keep_elites: true
+  shift_elites: true
+  fraction_elites_reused: 0.3
+  use_mean_actions: false
+  cost_along_trajectory: best
+  profile: paper             # paper | original (method.md §14: the published numbers used original)

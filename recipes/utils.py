@@ -1,0 +1,511 @@
+"""Factories and helpers shared by the two recipes (``cee_us.py`` and ``zero_shot.py``).
+
+Everything here composes library pieces; nothing of the library imports it.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import math
+import os
+import shutil
+import time
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import matplotlib
+
+# Headless MuJoCo rendering (videos only): EGL where the library exists. mujoco
+# imports the named backend at import time, so never name a missing one.
+os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "disable")
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+PLANNER_KEYS = (
+    "planning_horizon",
+    "num_samples",
+    "num_elites",
+    "iterations",
+    "noise_beta",
+    "init_std",
+    "momentum",
+    "keep_elites",
+    "shift_elites",
+    "fraction_elites_reused",
+    "use_mean_actions",
+    "cost_along_trajectory",
+    "profile",
+)
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing or out of range."""
+
+
+def check(cond: bool, key: str, value, expected: str) -> None:
+    """Raise :class:`ConfigError` naming ``key`` unless ``cond`` holds."""
+    if not cond:
+        raise ConfigError(f"config value {key}={value!r} is invalid: expected {expected}")
+
+
+def positive_int(cfg: Mapping, key: str, prefix: str) -> None:
+    """Check that ``cfg[key]`` is an integer >= 1."""
+    value = cfg[key]
+    check(
+        isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+        f"{prefix}{key}",
+        value,
+        "an integer >= 1",
+    )
+
+
+def validate_planner(cfg: Mapping) -> None:
+    """Check the planner section; raises :class:`ConfigError` naming the bad key."""
+    for key in ("planning_horizon", "num_samples", "num_elites", "iterations"):
+        positive_int(cfg, key, "planner.")
+    check(
+        cfg["num_elites"] <= cfg["num_samples"],
+        "planner.num_elites",
+        cfg["num_elites"],
+        f"at most planner.num_samples ({cfg['num_samples']})",
+    )
+    check(float(cfg["noise_beta"]) >= 0, "planner.noise_beta", cfg["noise_beta"], ">= 0")
+    check(float(cfg["init_std"]) > 0, "planner.init_std", cfg["init_std"], "> 0")
+    check(
+        0.0 <= float(cfg["momentum"]) < 1.0, "planner.momentum", cfg["momentum"], "in [0, 1)"
+    )
+    check(
+        0.0 <= float(cfg["fraction_elites_reused"]) <= 1.0,
+        "planner.fraction_elites_reused",
+        cfg["fraction_elites_reused"],
+        "in [0, 1]",
+    )
+    check(
+        cfg["cost_along_trajectory"] in ("sum", "best"),
+        "planner.cost_along_trajectory",
+        cfg["cost_along_trajectory"],
+        "'sum' or 'best'",
+    )
+    check(
+        cfg["profile"] in ("paper", "original"),
+        "planner.profile",
+        cfg["profile"],
+        "'paper' or 'original'",
+    )
+    for key in ("keep_elites", "shift_elites", "use_mean_actions"):
+        check(isinstance(cfg[key], bool), f"planner.{key}", cfg[key], "true or false")
+
+
+def validate_common(cfg: DictConfig) -> None:
+    """Checks shared by both recipes: device, threads, planner."""
+    check(
+        cfg.device in ("auto", "cpu", "cuda") or str(cfg.device).startswith("cuda:"),
+        "device",
+        cfg.device,
+        "'auto', 'cpu', 'cuda' or 'cuda:N'",
+    )
+    if cfg.num_threads is not None:
+        positive_int(cfg, "num_threads", "")
+    check(isinstance(cfg.seed, int), "seed", cfg.seed, "an integer")
+    validate_planner(cfg.planner)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"config value device={name!r} is invalid: CUDA is not available")
+    return device
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def planner_kwargs(cfg: Mapping) -> dict:
+    """The planner section as keyword arguments of :class:`ICEMPlanner`."""
+    return {key: cfg[key] for key in PLANNER_KEYS}
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """Write with ``torch.save`` to a temporary file, then rename over ``path``.
+
+    A crash mid-write leaves the previous file intact.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def plot_history(history: list[dict], keys: Iterable[str], path: Path, title: str) -> None:
+    """Plot metrics (one line each) over iterations and save a PNG atomically."""
+    keys = list(keys)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    iterations = [h["iteration"] for h in history]
+    for key in keys:
+        ax.plot(iterations, [h.get(key, math.nan) for h in history], marker="o", label=key)
+    ax.set_xlabel("free-play iteration")
+    ax.set_ylabel("fraction of time steps")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def save_gif(frames: list[np.ndarray], path: Path, fps: int = 25) -> None:
+    """Save RGB frames as an animated GIF (Pillow ships with matplotlib)."""
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in frames]
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
+    )
+
+
+# ----------------------------------------------------------------- validation
+ENV_NAMES = ("playground", "construction")
+
+
+def validate_env(cfg: Mapping) -> None:
+    """Check the env section (names; object counts are checked by the envs)."""
+    check(cfg["name"] in ENV_NAMES, "env.name", cfg["name"], f"one of {ENV_NAMES}")
+
+
+def validate_model(cfg: Mapping) -> None:
+    """Check the model section."""
+    check(cfg["name"] in ("gnn", "mlp"), "model.name", cfg["name"], "'gnn' or 'mlp'")
+    for key in ("hidden", "num_layers", "ensemble_size"):
+        positive_int(cfg, key, "model.")
+    check(cfg["ensemble_size"] >= 2, "model.ensemble_size", cfg["ensemble_size"],
+          ">= 2 (disagreement needs at least two members)")
+    train = cfg["train"]
+    for key in ("batch_size", "epochs"):
+        positive_int(train, key, "model.train.")
+    check(float(train["lr"]) > 0, "model.train.lr", train["lr"], "> 0")
+    check(float(train["weight_decay"]) >= 0, "model.train.weight_decay",
+          train["weight_decay"], ">= 0")
+    check(float(train["adam_eps"]) > 0, "model.train.adam_eps", train["adam_eps"], "> 0")
+
+
+# ------------------------------------------------------------------ factories
+def make_env(cfg: Mapping, *, task: str, device: torch.device, seed: int,
+             num_objects: int | None = None, max_episode_steps: int | None = None):
+    """The real env of ``cfg.name`` for ``task``, with ``InitTracker`` for the planner."""
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
+
+    steps = max_episode_steps or cfg["episode_length"]
+    if cfg["name"] == "playground":
+        objects = list(cfg["objects"])
+        if num_objects is not None and num_objects != len(objects):
+            objects = playground_objects(num_objects)
+        base = PlaygroundEnv(objects, task, seed=seed, max_episode_steps=steps, device=device)
+    else:
+        blocks = num_objects if num_objects is not None else cfg["num_blocks"]
+        base = ConstructionEnv(blocks, task, seed=seed, max_episode_steps=steps, device=device)
+    return TransformedEnv(base, InitTracker())
+
+
+def playground_objects(n: int) -> list[str]:
+    """A PLAYGROUND object list of ``n`` objects: the free-play four, then the push6 mix.
+
+    4 gives one of each type; 6 gives the original push6 set (1 cube, 1 light
+    cube, 2 cylinders, 2 pyramids); other counts cycle through the types.
+    """
+    if n == 6:
+        return ["cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"]
+    types = ["cube", "cube_light", "cylinder", "pyramid"]
+    return [types[i % 4] for i in range(n)]
+
+
+def env_dims(env) -> dict[str, int]:
+    """Agent, object, static and action sizes read off an env's specs."""
+    obs = env.observation_spec
+    objects = obs["objects"]
+    return {
+        "agent_dim": obs["agent", "observation"].shape[-1],
+        "object_dim": objects["observation"].shape[-1],
+        "static_dim": objects["static"].shape[-1] if "static" in objects.keys() else 0,
+        "action_dim": env.action_spec.shape[-1],
+    }
+
+
+def make_world_model(cfg: Mapping, env):
+    """The GNN ensemble, or the MLP baseline for the env's object count."""
+    from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble
+
+    dims = env_dims(env)
+    common = dict(hidden=cfg["hidden"], num_layers=cfg["num_layers"],
+                  ensemble_size=cfg["ensemble_size"], init=cfg["init"])
+    if cfg["name"] == "gnn":
+        return GNNEnsemble(**dims, message_passing_rounds=cfg["message_passing_rounds"],
+                           **common)
+    num_objects = env.observation_spec["objects", "observation"].shape[-2]
+    return MLPEnsemble(**dims, num_objects=num_objects, **common)
+
+
+def make_planner(cfg: Mapping, env, model, reward, *, seed: int):
+    """iCEM over the model env built from ``env``'s specs and ``WorldModelWrapper(model, reward)``."""
+    from torchrl.modules import WorldModelWrapper
+
+    from ceeus_torchrl.envs import ObjectCentricModelEnv
+    from ceeus_torchrl.planners import ICEMPlanner
+
+    model_env = ObjectCentricModelEnv.from_env(env, WorldModelWrapper(model, reward))
+    return ICEMPlanner(model_env, **planner_kwargs(cfg), seed=seed)
+
+
+def make_disagreement_reward(cfg: Mapping, model):
+    """The intrinsic reward; normalised units read the model's target normaliser scales."""
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward
+
+    check(cfg["disagreement"] in ("std", "var"), "intrinsic_reward.disagreement",
+          cfg["disagreement"], "'std' or 'var'")
+    check(cfg["space"] in ("raw", "normalized"), "intrinsic_reward.space", cfg["space"],
+          "'raw' or 'normalized'")
+    scales = {}
+    if cfg["space"] == "normalized":
+        # The state normalisers' ``scale`` buffers are updated in place by training.
+        scales = {"agent_scale": model.module.agent_norm.scale,
+                  "object_scale": model.module.object_norm.scale}
+    return EnsembleDisagreementReward(cfg["disagreement"], cfg["space"], **scales)
+
+
+def make_trainer(cfg: Mapping, model, *, seed: int):
+    """The ensemble trainer with the model section's training settings."""
+    from ceeus_torchrl.models import EnsembleTrainer
+
+    train = cfg["train"]
+    return EnsembleTrainer(
+        model, lr=float(train["lr"]), weight_decay=float(train["weight_decay"]),
+        batch_size=train["batch_size"], epochs=train["epochs"],
+        adam_eps=float(train["adam_eps"]), normalizer_mode=train["normalizer"], seed=seed,
+    )
+
+
+def train_metrics(result) -> dict[str, float]:
+    """Per-member and mean losses of one training call, for the logger."""
+    out = {"train/loss": result.train_loss.mean().item(), "train/steps": result.num_steps}
+    out.update({f"train/loss_member_{i}": v for i, v in enumerate(result.train_loss.tolist())})
+    if result.held_out_loss is not None:
+        out["heldout/loss"] = result.held_out_loss.mean().item()
+        out.update({f"heldout/loss_member_{i}": v
+                    for i, v in enumerate(result.held_out_loss.tolist())})
+    return out
+
+
+class ForwardTimer:
+    """Accumulates the wall time a module spends in ``forward`` (through hooks)."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        self.total = 0.0
+        self._start = 0.0
+        module.register_forward_pre_hook(self._pre)
+        module.register_forward_hook(self._post)
+
+    def _pre(self, module, args) -> None:
+        self._start = time.perf_counter()
+
+    def _post(self, module, args, output) -> None:
+        self.total += time.perf_counter() - self._start
+
+    def pop(self) -> float:
+        """Time accumulated since the last call."""
+        total, self.total = self.total, 0.0
+        return total
+
+
+# ------------------------------------------------------------------ free play
+def random_episodes(cfg: Mapping, episodes: int, *, device: torch.device, seed: int):
+    """Transitions of ``episodes`` uniformly random episodes (a held-out model test set)."""
+    if episodes == 0:
+        return None
+    env = make_env(cfg, task="free_play", device=device, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+
+    def policy(td):
+        a = torch.rand(env.action_spec.shape, generator=generator)
+        return td.set("action", (low + (high - low) * a.to(low.device)))
+
+    data = torch.cat(
+        [env.rollout(cfg["episode_length"], policy, break_when_any_done=False)
+         for _ in range(episodes)]
+    )
+    env.close()
+    return data
+
+
+def interaction_metrics(env_name: str, data) -> dict[str, float]:
+    """The env's free-play interaction metrics, prefixed with ``interaction/``."""
+    from ceeus_torchrl.metrics import (
+        construction_interaction_metrics,
+        playground_interaction_metrics,
+    )
+
+    fn = playground_interaction_metrics if env_name == "playground" else construction_interaction_metrics
+    return {f"interaction/{k}": v for k, v in fn(data).items()}
+
+
+def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
+    keys = sorted(k for k in history[-1] if k.startswith("interaction/"))
+    plot_history(history, keys, path, f"CEE-US free play ({env_name}): interaction metrics")
+
+
+def short_postfix(metrics: Mapping[str, float]) -> dict[str, str]:
+    """A few numbers for the progress bar."""
+    out = {}
+    for key, value in metrics.items():
+        if key.startswith(("interaction/rel_one", "train/loss", "heldout/loss")):
+            out[key.split("/")[-1][:12]] = f"{value:.3g}"
+    return out
+
+
+def record_video(env, policy, steps: int, path: Path, logger=None) -> None:
+    """Run ``policy`` for ``steps`` steps, render every frame, save a GIF (and log it)."""
+    frames = []
+
+    def render(env_, td):
+        frames.append(env_.base_env.render())
+
+    if hasattr(policy, "reset"):
+        policy.reset()
+    env.rollout(steps, policy, callback=render, break_when_any_done=False)
+    save_gif(frames, path)
+    if logger is not None:
+        video = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).unsqueeze(0)
+        logger.log_video(path.stem, video)
+
+
+# --------------------------------------------------------------- checkpoints
+RESUME_DIR = "resume"
+
+
+def _numpy_state_to_tensors(state: tuple) -> tuple:
+    name, keys, pos, has_gauss, cached = state
+    return (name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(cached))
+
+
+def _rng_state(env, planner) -> dict:
+    import random
+
+    return {
+        "torch": torch.get_rng_state(),
+        # numpy's state holds an array: stored as a tensor so weights_only loading works.
+        "numpy": _numpy_state_to_tensors(np.random.get_state()),
+        "python": random.getstate(),
+        "env": env.base_env._rng.bit_generator.state,
+        "planner": planner.generator_states(),
+    }
+
+
+def _set_rng_state(state: Mapping, env, planner) -> None:
+    import random
+
+    torch.set_rng_state(state["torch"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy(), pos, has_gauss, cached))
+    random.setstate(state["python"])
+    env.base_env._rng.bit_generator.state = state["env"]
+    planner.set_generator_states(state["planner"])
+
+
+def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, planner,
+                    env, buffer, env_name: str, logger=None) -> None:
+    """Write the world-model checkpoint and the full resume state, both atomically.
+
+    ``checkpoints/model_iter_XXXX.pt`` (kept for every checkpoint, for zero-shot
+    evaluation of intermediate models) and ``checkpoints/model_latest.pt`` hold
+    the model with its normalisers. ``resume/`` holds everything an exact resume
+    needs: optimiser, planner state, all RNG states, the iteration counter, the
+    metric history and the replay buffer. It is written to ``resume.tmp/`` and
+    swapped in by renames, so a crash at any point leaves a complete previous
+    checkpoint (``resume/`` or, mid-swap, ``resume.old/``).
+    """
+    from ceeus_torchrl.models import save_world_model
+
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    extra = {"env": env_name, "iteration": iteration}
+    save_world_model(ckpt_dir / f"model_iter_{iteration:04d}.pt", model, extra=extra)
+    shutil.copyfile(ckpt_dir / f"model_iter_{iteration:04d}.pt", ckpt_dir / ".model_latest.tmp")
+    os.replace(ckpt_dir / ".model_latest.tmp", ckpt_dir / "model_latest.pt")
+
+    tmp, final, old = (run_dir / f"{RESUME_DIR}{s}" for s in (".tmp", "", ".old"))
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    state = {
+        "format": "ceeus_torchrl/free_play_resume/1",
+        "env": env_name,
+        "iteration": iteration,
+        "history": history,
+        "model": model.state_dict(),
+        "trainer": trainer.state_dict(),
+        "rng": _rng_state(env, planner),
+        "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
+    }
+    atomic_torch_save(state, tmp / "state.pt")
+    buffer.dumps(tmp / "buffer")
+    if final.exists():
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def find_resume_state(run_dir: Path) -> Path | None:
+    """The complete resume folder of a run, if any (``resume/``, else ``resume.old/``)."""
+    for name in (RESUME_DIR, f"{RESUME_DIR}.old"):
+        folder = run_dir / name
+        if (folder / "state.pt").is_file() and (folder / "buffer").is_dir():
+            return folder
+    return None
+
+
+def load_resume_state(folder: Path, *, model, trainer, planner, env, buffer,
+                      env_name: str) -> tuple[int, list[dict], dict | None]:
+    """Restore a run from ``folder``.
+
+    Returns:
+        The next iteration, the metric history and the logger state.
+    """
+    try:
+        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise RuntimeError(f"the resume checkpoint {folder / 'state.pt'} is corrupt: {err}") from err
+    if not isinstance(state, dict) or state.get("format") != "ceeus_torchrl/free_play_resume/1":
+        raise RuntimeError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
+    if state["env"] != env_name:
+        raise RuntimeError(
+            f"{folder} was written by a {state['env']!r} run; this run is {env_name!r}"
+        )
+    model.load_state_dict(state["model"])
+    trainer.load_state_dict(state["trainer"])
+    _set_rng_state(state["rng"], env, planner)
+    buffer.loads(folder / "buffer")
+    return state["iteration"], list(state["history"]), state["logger"]
+
+
+def truncate_csv_logs(log_dir: Path, start_iteration: int) -> None:
+    """Drop CSV rows logged at or after ``start_iteration`` (work redone after a resume)."""
+    for csv_file in Path(log_dir).rglob("*.csv"):
+        rows = csv_file.read_text().splitlines()
+        kept = [r for r in rows if r and int(float(r.split(",")[0])) < start_iteration]
+        csv_file.write_text("".join(f"{r}\n" for r in kept))

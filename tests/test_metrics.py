@@ -1,0 +1,108 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ceeus_torchrl.metrics import (
+    construction_interaction_metrics,
+    episode_score,
+    playground_interaction_metrics,
+)
+
+
+def _transitions(objects, next_objects, agent=None):
+    batch = objects.shape[:-2]
+    data = {
+        ("objects", "observation"): objects,
+        ("next", "objects", "observation"): next_objects,
+    }
+    if agent is not None:
+        data[("agent", "observation")] = agent
+    return TensorDict(data, batch)
+
+
+def test_playground_counts_moved_objects():
+    objects = torch.zeros(4, 4, 6)
+    nxt = objects.clone()
+    nxt[1, 0, 0] = 0.01  # one object moves in x
+    nxt[2, :2, 2] = 0.01  # two rotate
+    nxt[3, :3, 1] = 0.01  # three move in y
+    nxt[0, :, 3:] = 5.0  # velocities alone do not count as moving
+    agent = torch.zeros(4, 4)
+    m = playground_interaction_metrics(_transitions(objects, nxt, agent))
+    assert m["rel_one_object_time"] == pytest.approx(0.25)
+    assert m["rel_two_objects_time"] == pytest.approx(0.25)
+    assert m["rel_more_than_two_objects_time"] == pytest.approx(0.25)
+    assert m["rel_wall_time"] == 0.0
+
+
+def test_playground_move_threshold_is_strict():
+    objects = torch.zeros(2, 1, 6)
+    nxt = objects.clone()
+    nxt[0, 0, 0] = 0.5e-3
+    nxt[1, 0, 0] = 2e-3
+    m = playground_interaction_metrics(_transitions(objects, nxt, torch.zeros(2, 4)))
+    assert m["rel_one_object_time"] == pytest.approx(0.5)
+
+
+def test_playground_wall_check_position_vs_original():
+    agent = torch.zeros(3, 4)
+    agent[0, 0] = 1.82  # at a wall
+    agent[1, 3] = -1.79  # only a velocity near 1.8: the original's bug counts it
+    objects = torch.zeros(3, 2, 6)
+    data = _transitions(objects, objects.clone(), agent)
+    assert playground_interaction_metrics(data)["rel_wall_time"] == pytest.approx(1 / 3)
+    original = playground_interaction_metrics(data, wall_check="original")
+    assert original["rel_wall_time"] == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="wall_check"):
+        playground_interaction_metrics(data, wall_check="velocity")
+
+
+def test_construction_metrics():
+    h = 0.4245
+    objects = torch.zeros(5, 3, 12)
+    objects[..., 2] = h
+    nxt = objects.clone()
+    nxt[0, 0, 0] += 0.01  # one block pushed
+    nxt[1, :2, 1] += 0.01  # two blocks pushed
+    nxt[2, 0, 2] = h + 0.05  # lifted (also moved)
+    nxt[3, 1, 3] = math.pi / 2  # flipped, spinning
+    nxt[3, 1, 9] = 0.05
+    nxt[4, 2, 4] = 2 * math.pi - 0.1  # angle wrap, no spin: not a flip
+    m = construction_interaction_metrics(_transitions(objects, nxt))
+    assert m["rel_one_object_time"] == pytest.approx(2 / 5)
+    assert m["rel_two_or_more_objects_time"] == pytest.approx(1 / 5)
+    assert m["rel_air_time"] == pytest.approx(1 / 5)
+    assert m["rel_obj_flip_time"] == pytest.approx(1 / 5)
+
+
+def test_metrics_accept_time_batched_data():
+    objects = torch.zeros(2, 3, 4, 6)  # [envs, time, N, d]
+    nxt = objects.clone()
+    nxt[0, 0, 0, 0] = 1.0
+    m = playground_interaction_metrics(_transitions(objects, nxt, torch.zeros(2, 3, 4)))
+    assert m["rel_one_object_time"] == pytest.approx(1 / 6)
+
+
+def test_episode_scores():
+    placed_late = torch.tensor([0.0] * 4 + [0.5] * 2 + [1.0] * 6)
+    flicker = torch.tensor([1.0, 0.5] * 6)
+    assert episode_score(placed_late, "sustained").item() == 1.0
+    assert episode_score(flicker, "sustained").item() == 0.5
+    assert episode_score(flicker, "final").item() == 0.5
+    assert episode_score(flicker, "max").item() == 1.0
+    batch = torch.stack([placed_late, flicker]).unsqueeze(-1)  # [2, T, 1]
+    assert episode_score(batch, "sustained").tolist() == [1.0, 0.5]
+    # exactly 5 steps at a value is not "more than 5"
+    five = torch.tensor([0.0] + [1.0] * 5)
+    assert episode_score(five, "sustained").item() == 0.0
+    assert episode_score(torch.cat([five, torch.zeros(1)]), "final").item() == 0.0
+    with pytest.raises(ValueError, match="unknown scoring"):
+        episode_score(flicker, "best")
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])

@@ -1,0 +1,683 @@
+"""Tests of the colored noise and the iCEM planner (ceeus_torchrl.planners)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.model_based import ModelBasedEnvBase
+from torchrl.modules import CEMPlanner, WorldModelWrapper
+
+from ceeus_torchrl.planners import (
+    ICEMPlanner,
+    colored_noise,
+    colored_noise_actions,
+    icem_settings,
+)
+
+# --------------------------------------------------------------------------
+# A 2-D point mass with known dynamics: v' = 0.95 v + 0.1 a, p' = p + 0.1 v'.
+DT, DAMP = 0.1, 0.95
+GOAL = (1.0, 0.5)
+
+
+class PointMassStep(torch.nn.Module):
+    def forward(self, pos: torch.Tensor, vel: torch.Tensor, action: torch.Tensor):
+        vel = DAMP * vel + DT * action
+        return pos + DT * vel, vel
+
+
+class PointMassReward(torch.nn.Module):
+    def forward(self, pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return -torch.linalg.vector_norm(pos - goal, dim=-1, keepdim=True)
+
+
+def _specs(env: EnvBase, low: float = -1.0, high: float = 1.0) -> None:
+    env.observation_spec = Composite(
+        pos=Unbounded((2,)), vel=Unbounded((2,)), goal=Unbounded((2,))
+    )
+    env.action_spec = Bounded(low, high, (2,))
+    env.reward_spec = Unbounded((1,))
+
+
+class PointMassModelEnv(ModelBasedEnvBase):
+    """Batch-unlocked model env; planned through ``env.rollout``."""
+
+    def __init__(self, low: float = -1.0, high: float = 1.0) -> None:
+        super().__init__(
+            WorldModelWrapper(
+                TensorDictModule(
+                    PointMassStep(), ["pos", "vel", "action"], ["pos", "vel"]
+                ),
+                TensorDictModule(PointMassReward(), ["pos", "goal"], ["reward"]),
+            )
+        )
+        _specs(self, low, high)
+
+    def _reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.select("pos", "vel", "goal").clone()
+
+
+class FastPointMassEnv(PointMassModelEnv):
+    """Same env with the CONTRACT fast path (``expand_state`` / ``imagine``)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.imagined: list[torch.Tensor] = []
+        self.record = False
+        self.transition_model = self.world_model[0]
+        self.reward_model = self.world_model[1]
+
+    def expand_state(self, tensordict: TensorDictBase) -> dict:
+        return {k: tensordict.get(k) for k in ("pos", "vel", "goal")}
+
+    def imagine(self, state: dict, actions: torch.Tensor) -> torch.Tensor:
+        if self.record:
+            self.imagined.append(actions.clone())
+        pos, vel, goal = state["pos"], state["vel"], state["goal"]
+        step, reward = self.world_model[0].module, self.world_model[1].module
+        out = []
+        for t in range(actions.shape[-2]):
+            pos, vel = step(pos, vel, actions[..., t, :])
+            out.append(reward(pos, goal))
+        return torch.cat(out, -1)
+
+
+class RealPointMass(EnvBase):
+    """The "real" env (batch-locked, batch ``[]``) for collector tests."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        _specs(self)
+        self._step_fn = PointMassStep()
+
+    def _reset(self, tensordict):
+        return TensorDict(
+            pos=torch.full((2,), -1.0), vel=torch.zeros(2), goal=torch.tensor(GOAL)
+        )
+
+    def _step(self, tensordict):
+        pos, vel = self._step_fn(
+            tensordict["pos"], tensordict["vel"], tensordict["action"]
+        )
+        reward = PointMassReward()(pos, tensordict["goal"])
+        return TensorDict(
+            pos=pos,
+            vel=vel,
+            goal=tensordict["goal"].clone(),
+            reward=reward,
+            done=torch.zeros(1, dtype=torch.bool),
+            terminated=torch.zeros(1, dtype=torch.bool),
+        )
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def start_td(batch: tuple[int, ...] = (), offset: float = 0.0) -> TensorDict:
+    pos = torch.full((*batch, 2), -1.0)
+    if batch:
+        pos = pos + offset * torch.arange(math.prod(batch)).reshape(*batch, 1).float()
+    return TensorDict(
+        pos=pos,
+        vel=torch.zeros(*batch, 2),
+        goal=torch.tensor(GOAL).expand(*batch, 2).clone(),
+        batch_size=batch,
+    )
+
+
+def run_episode(
+    planner, steps: int, td: TensorDict | None = None
+) -> tuple[float, float]:
+    """Closed loop on the true dynamics; returns (final distance, return)."""
+    td = start_td() if td is None else td
+    step, ret = PointMassStep(), 0.0
+    for _ in range(steps):
+        action = planner(td.clone())["action"]
+        td["pos"], td["vel"] = step(td["pos"], td["vel"], action)
+        ret -= float((td["pos"] - td["goal"]).norm(dim=-1).sum())
+    return float((td["pos"] - td["goal"]).norm(dim=-1).max()), ret
+
+
+SMALL = {"planning_horizon": 12, "num_samples": 24, "num_elites": 5, "iterations": 3}
+
+
+# --------------------------------------------------------------------------
+# Colored noise
+def test_colored_noise_shape_and_seed():
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    a = colored_noise_actions(2.0, (3, 7), 30, 4, generator=g1)
+    b = colored_noise_actions(2.0, (3, 7), 30, 4, generator=g2)
+    assert a.shape == (3, 7, 30, 4)
+    assert torch.equal(a, b)
+    assert colored_noise(1.0, (5, 1)).shape == (5, 1)
+    assert colored_noise(1.0, (4, 31)).shape == (4, 31)  # odd length
+    with pytest.raises(ValueError, match="beta"):
+        colored_noise(-1.0, (4, 8))
+    with pytest.raises(ValueError, match="normalization"):
+        colored_noise(1.0, (4, 8), normalization="bad")
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0, 2.0, 3.0])
+def test_colored_noise_spectral_slope(beta):
+    g = torch.Generator().manual_seed(0)
+    n = 512
+    x = colored_noise(beta, (400, n), generator=g).double()
+    power = torch.fft.rfft(x, dim=-1).abs().square().mean(0)
+    f = torch.fft.rfftfreq(n, dtype=torch.float64)
+    sel = slice(4, n // 4)  # away from the clamped low end and the Nyquist end
+    lf, lp = f[sel].log(), power[sel].log()
+    slope = ((lf - lf.mean()) * (lp - lp.mean())).sum() / (
+        lf - lf.mean()
+    ).square().sum()
+    assert abs(float(slope) + beta) < 0.15
+
+
+def test_colored_noise_per_step_scale():
+    g = torch.Generator().manual_seed(1)
+    # White noise: unit per-step std.
+    assert (
+        abs(float(colored_noise(0.0, (20000, 30), generator=g).std(0).mean()) - 1.0)
+        < 0.03
+    )
+    # Original normalisation: ~1.2 at beta 3.5, H 30 (method.md 7.2).
+    std = float(colored_noise(3.5, (20000, 30), generator=g).std(0).mean())
+    assert 1.15 < std < 1.25
+    # Unit normalisation: per-step std 1 for every beta and length.
+    for beta, n in ((2.0, 30), (3.5, 30), (3.5, 31)):
+        x = colored_noise(beta, (20000, n), generator=g, normalization="unit")
+        assert abs(float(x.std(0).mean()) - 1.0) < 0.03
+    # Smoother with larger beta: lag-1 autocorrelation increases.
+    acs = []
+    for beta in (0.0, 1.0, 2.0, 3.5):
+        x = colored_noise(beta, (4000, 30), generator=g)
+        acs.append(float((x[:, 1:] * x[:, :-1]).mean() / x.square().mean()))
+    assert acs == sorted(acs) and acs[0] < 0.05 and acs[-1] > 0.9
+
+
+# --------------------------------------------------------------------------
+# Construction, options, settings
+def test_defaults_are_table_s3_and_profiles():
+    planner = ICEMPlanner(FastPointMassEnv())
+    assert (planner.planning_horizon, planner.num_samples, planner.num_elites) == (
+        30,
+        128,
+        10,
+    )
+    assert (
+        planner.iterations == 3
+        and planner.noise_beta == 3.5
+        and planner.init_std == 0.5
+    )
+    assert planner.momentum == 0.1 and planner.num_reused == 3
+    assert (
+        planner.keep_elites
+        and planner.shift_elites
+        and planner.cost_along_trajectory == "sum"
+    )
+    # Paper (D1, D3, D8): execute the elite mean, always add the mean, all steps, K stds.
+    assert planner.execute == "mean" and planner.add_mean_sample
+    assert not planner.best_skip_first and not planner.elite_std_over_ensemble_copies
+    assert planner.use_fast_path
+    orig = ICEMPlanner(FastPointMassEnv(), profile="original", use_mean_actions=False)
+    assert orig.execute == "best" and not orig.add_mean_sample
+    assert orig.best_skip_first and orig.elite_std_over_ensemble_copies
+    assert ICEMPlanner(FastPointMassEnv(), use_mean_actions=False).execute == "best"
+    assert (
+        ICEMPlanner(FastPointMassEnv(), profile="original", execute="mean").execute
+        == "mean"
+    )
+    for kwargs, match in (
+        ({"cost_along_trajectory": "max"}, "cost_along_trajectory"),
+        ({"num_elites": 200}, "num_elites"),
+        ({"profile": "foo"}, "profile"),
+        ({"fraction_elites_reused": 2.0}, "fraction"),
+        ({"shift_mode": "x"}, "shift_mode"),
+        ({"momentum": 1.0}, "momentum"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ICEMPlanner(FastPointMassEnv(), **kwargs)
+    with pytest.raises(ValueError, match="use_fast_path"):
+        ICEMPlanner(PointMassModelEnv(), use_fast_path=True)
+
+
+def test_icem_settings_tables():
+    assert icem_settings("push")["planning_horizon"] == 40
+    assert icem_settings("push")["init_std"] == 0.8
+    stack = icem_settings("stack")
+    assert stack["cost_along_trajectory"] == "best" and not stack["use_mean_actions"]
+    assert icem_settings("throw")["noise_beta"] == 2.0
+    pg = icem_settings("playground_free_play")
+    assert not pg["keep_elites"] and not pg["shift_elites"] and pg["init_std"] == 0.8
+    assert "init_std" not in icem_settings("construction_free_play")  # paper: 0.5 (D4)
+    assert icem_settings("construction_free_play", "original")["init_std"] == 0.8
+    assert not icem_settings("pick_and_place", "original")["shift_elites"]  # D5
+    planner = ICEMPlanner(FastPointMassEnv(), **icem_settings("flip", "original"))
+    assert planner.execute == "best" and planner.profile == "original"
+    with pytest.raises(ValueError, match="task"):
+        icem_settings("dance")
+
+
+# --------------------------------------------------------------------------
+# Planning behaviour
+def test_reaches_goal():
+    planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)
+    final, _ = run_episode(planner, 40)
+    assert final < 0.1
+
+
+def test_beats_torchrl_cem_at_same_budget():
+    icem_returns, cem_returns = [], []
+    for seed in range(3):
+        icem = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=seed)
+        icem_returns.append(run_episode(icem, 30)[1])
+        torch.manual_seed(seed)
+        cem = CEMPlanner(PointMassModelEnv(), 12, 3, 24, 5)
+        cem_returns.append(run_episode(cem, 30)[1])
+    assert sum(icem_returns) > sum(cem_returns)
+    assert min(icem_returns) > max(cem_returns)
+
+
+def test_fast_path_matches_rollout_path():
+    fast = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5)
+    slow = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5, use_fast_path=False)
+    assert fast.use_fast_path and not slow.use_fast_path
+    td = start_td()
+    for _ in range(3):
+        a_fast = fast(td.clone())["action"]
+        a_slow = slow(td.clone())["action"]
+        torch.testing.assert_close(a_fast, a_slow)
+        td["pos"], td["vel"] = PointMassStep()(td["pos"], td["vel"], a_fast)
+
+
+def test_generic_env_without_fast_path():
+    planner = ICEMPlanner(
+        PointMassModelEnv(), planning_horizon=5, num_samples=8, num_elites=3, seed=0
+    )
+    assert not planner.use_fast_path
+    out = planner(start_td((2,), offset=0.2))
+    assert out["action"].shape == (2, 2)
+
+
+def test_actions_are_clipped_to_spec():
+    env = FastPointMassEnv(low=-0.3, high=0.2)
+    env.record = True
+    planner = ICEMPlanner(env, **SMALL, init_std=3.0, seed=0)
+    action = planner(start_td())["action"]
+    seen = torch.cat([a.flatten() for a in env.imagined])
+    assert seen.min() >= -0.3 and seen.max() <= 0.2
+    assert (seen == 0.2).any() and (seen == -0.3).any()  # clipping is active
+    assert -0.3 <= float(action.min()) and float(action.max()) <= 0.2
+
+
+def test_shift_elites_overwrite_first_rows():
+    env = FastPointMassEnv()
+    planner = ICEMPlanner(env, **SMALL, keep_elites=False, seed=0)
+    n = planner.num_reused
+    assert n == 1
+    td = start_td()
+    planner(td)
+    stored = planner._elites.clone()  # [1, n, H, A]
+    env.record = True
+    planner(td)
+    first = env.imagined[0]  # iteration 0 of the second call
+    assert first.shape[1] == planner.num_samples  # overwrite keeps P rows
+    torch.testing.assert_close(first[:, :n, :-1], stored[:, :, 1:])
+    # Without shift_elites the first rows are ordinary samples.
+    env2 = FastPointMassEnv()
+    plain = ICEMPlanner(env2, **SMALL, keep_elites=False, shift_elites=False, seed=0)
+    plain(td)
+    env2.record = True
+    plain(td)
+    assert not torch.allclose(env2.imagined[0][:, :n, :-1], plain._elites[:, :, 1:])
+
+
+def test_shift_mode_append_and_population_decay():
+    env = FastPointMassEnv()
+    planner = ICEMPlanner(
+        env, **SMALL, shift_mode="append", population_decay=1.5, seed=0
+    )
+    planner(start_td())
+    env.record = True
+    planner(start_td())
+    rows = [a.shape[1] for a in env.imagined]
+    n = planner.num_reused
+    assert rows == [24 + n, 16, 10]  # P + shifted, then max(2K, P/gamma)
+
+
+def test_keep_elites_not_resimulated_and_monotone():
+    env = FastPointMassEnv()
+    planner = ICEMPlanner(
+        env, **SMALL, shift_elites=False, add_mean_sample=False, seed=1
+    )
+    env.record = True
+    planner(start_td())
+    assert [a.shape[1] for a in env.imagined] == [24, 24, 24]  # static rollout shape
+    assert planner.last_plan["costs"].shape == (1, 24 + planner.num_reused)
+    best = planner.last_plan["best_costs"][:, 0]
+    assert bool((best[1:] <= best[:-1]).all())  # the best elite survives
+
+
+def test_mean_sample_at_last_iteration():
+    env = FastPointMassEnv()
+    planner = ICEMPlanner(env, **{**SMALL, "iterations": 1}, shift_elites=False, seed=0)
+    env.record = True
+    planner(start_td())
+    # At t = 0 the mean is the middle of the bounds.
+    assert torch.equal(env.imagined[0][0, 0], torch.zeros(12, 2))
+    env2 = FastPointMassEnv()
+    no_mean = ICEMPlanner(
+        env2,
+        **{**SMALL, "iterations": 1},
+        shift_elites=False,
+        add_mean_sample=False,
+        seed=0,
+    )
+    env2.record = True
+    no_mean(start_td())
+    assert not torch.equal(env2.imagined[0][0, 0], torch.zeros(12, 2))
+
+
+def test_execute_best_vs_mean():
+    td = start_td()
+    best = ICEMPlanner(FastPointMassEnv(), **SMALL, execute="best", seed=2)
+    action = best(td.clone())["action"]
+    plan = best.last_plan
+    expected = plan["actions"][0, plan["costs"][0].argmin(), 0]
+    torch.testing.assert_close(action, expected)
+    mean = ICEMPlanner(FastPointMassEnv(), **SMALL, execute="mean", seed=2)
+    action = mean(td.clone())["action"]
+    plan = mean.last_plan
+    top = plan["actions"][0, plan["costs"][0].argsort()[: mean.num_elites]]
+    torch.testing.assert_close(action, top.mean(0)[0])
+    torch.testing.assert_close(action, plan["elite_mean"][0, 0])
+
+
+def test_cost_sum_vs_best():
+    rewards = torch.tensor([[[5.0, 1.0, 2.0], [0.0, 3.0, 3.0]]])  # [Bf=1, n=2, H=3]
+    env = FastPointMassEnv()
+    total = ICEMPlanner(env, planning_horizon=3, num_samples=4, num_elites=2)
+    torch.testing.assert_close(
+        total._reduce_rewards(rewards), torch.tensor([[-8.0, -6.0]])
+    )
+    best = ICEMPlanner(
+        env,
+        planning_horizon=3,
+        num_samples=4,
+        num_elites=2,
+        cost_along_trajectory="best",
+    )
+    torch.testing.assert_close(
+        best._reduce_rewards(rewards), torch.tensor([[-5.0, -3.0]])
+    )
+    skip = ICEMPlanner(
+        env,
+        planning_horizon=3,
+        num_samples=4,
+        num_elites=2,
+        cost_along_trajectory="best",
+        best_skip_first=True,
+    )
+    torch.testing.assert_close(
+        skip._reduce_rewards(rewards), torch.tensor([[-2.0, -3.0]])
+    )
+    # Per-member rewards [Bf, n, H, E]: reduce over time, then average members.
+    per_member = torch.stack([rewards, 2 * rewards], -1)
+    torch.testing.assert_close(
+        best._reduce_rewards(per_member), torch.tensor([[-7.5, -4.5]])
+    )
+    # End to end both modes plan sensibly.
+    planner = ICEMPlanner(
+        FastPointMassEnv(), **SMALL, cost_along_trajectory="best", seed=0
+    )
+    assert run_episode(planner, 40)[0] < 0.15
+
+
+def test_elite_std_over_ensemble_copies():
+    elites = torch.randn(1, 10, 4, 2)
+    plain = ICEMPlanner(FastPointMassEnv(), **SMALL)
+    copies = ICEMPlanner(
+        FastPointMassEnv(),
+        **SMALL,
+        elite_std_over_ensemble_copies=True,
+        ensemble_size=5,
+    )
+    _, s_plain = plain._fit(elites)
+    _, s_copies = copies._fit(elites)
+    torch.testing.assert_close(
+        s_copies / s_plain, torch.full_like(s_plain, math.sqrt(45 / 49))
+    )
+    dup = elites.repeat_interleave(5, dim=1)
+    torch.testing.assert_close(s_copies, dup.std(1))
+
+
+def test_state_reset_at_episode_start():
+    s0 = start_td()
+    s1 = start_td()
+    s1["pos"] = torch.tensor([0.3, -0.2])
+    s1b = start_td()
+    s1b["pos"] = torch.tensor([-0.5, 0.9])
+
+    def third_action(second: TensorDict, reset: bool) -> torch.Tensor:
+        planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=7)
+        planner(s0.clone())
+        planner(second.clone())
+        td = s0.clone()
+        td["is_init"] = torch.tensor([reset])
+        return planner(td)["action"]
+
+    # After is_init the history (s1 vs s1b) no longer matters...
+    torch.testing.assert_close(third_action(s1, True), third_action(s1b, True))
+    # ...but without it the warm start carries over.
+    assert not torch.allclose(third_action(s1, False), third_action(s1b, False))
+    # reset() does the same as is_init.
+    planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=7)
+    planner(s0.clone())
+    planner(s1.clone())
+    planner.reset()
+    torch.testing.assert_close(planner(s0.clone())["action"], third_action(s1b, True))
+
+
+def test_partial_reset_in_batch():
+    planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)
+    td = start_td((2,), offset=0.3)
+    planner(td.clone())
+    assert bool(planner._has_elites.all())
+    td["is_init"] = torch.tensor([[True], [False]])
+    planner.reset(td["is_init"])
+    assert planner._has_elites.tolist() == [False, True]
+    assert torch.equal(planner._mean[0], torch.zeros(12, 2))
+    assert not torch.equal(planner._mean[1], torch.zeros(12, 2))
+
+
+def test_batched_equals_alone():
+    seed, batch = 11, 3
+    batched = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=seed)
+    alone = [
+        ICEMPlanner(FastPointMassEnv(), **SMALL, seed=seed + b) for b in range(batch)
+    ]
+    td = start_td((batch,), offset=0.4)
+    for _ in range(3):
+        actions = batched(td.clone())["action"]
+        for b in range(batch):
+            torch.testing.assert_close(actions[b], alone[b](td[b].clone())["action"])
+        td["pos"], td["vel"] = PointMassStep()(td["pos"], td["vel"], actions)
+    # Multi-dim batches come back in their shape.
+    out = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)(start_td((2, 2), offset=0.1))
+    assert out["action"].shape == (2, 2, 2)
+
+
+def test_seeded_reproducible():
+    a = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=4)(start_td())["action"]
+    b = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=4)(start_td())["action"]
+    c = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5)(start_td())["action"]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+class NaNEnv(FastPointMassEnv):
+    """Rewards are NaN for candidates whose first action pushes +x."""
+
+    def imagine(self, state, actions):
+        rewards = super().imagine(state, actions)
+        bad = actions[..., 0, 0] > 0.0
+        return torch.where(
+            bad.unsqueeze(-1), torch.full_like(rewards, float("nan")), rewards
+        )
+
+
+def test_nan_costs_never_elite_and_reported():
+    planner = ICEMPlanner(NaNEnv(), **SMALL, execute="best", seed=0)
+    with pytest.warns(RuntimeWarning, match="NaN"):
+        action = planner(start_td())["action"]
+    assert planner.nan_cost_count > 0 and planner.last_nan_cost_count > 0
+    assert float(action[0]) <= 0.0
+    plan = planner.last_plan
+    top = plan["costs"][0].argsort()[: planner.num_elites]
+    assert torch.isfinite(plan["costs"][0, top]).all()
+    assert (plan["actions"][0, top, 0, 0] <= 0.0).all()
+    count = planner.nan_cost_count
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once, then only logged
+        planner(start_td())
+    assert planner.nan_cost_count > count
+
+
+def test_collector_policy_with_init_tracker():
+    from torchrl.collectors import Collector
+
+    env = TransformedEnv(RealPointMass(), StepCounter(max_steps=4))
+    env.append_transform(InitTracker())
+    planner = ICEMPlanner(
+        FastPointMassEnv(), planning_horizon=5, num_samples=8, num_elites=3, seed=0
+    )
+    resets: list[bool] = []
+    original = planner.reset
+
+    def spy(mask=None):
+        if mask is not None:
+            resets.append(bool(mask.any()))
+        original(mask)
+
+    planner.reset = spy
+    collector = Collector(env, planner, frames_per_batch=8, total_frames=8)
+    for batch in collector:
+        assert batch["action"].shape == (8, 2)
+        assert batch["is_init"].reshape(-1).tolist() == [True, False, False, False] * 2
+    collector.shutdown()
+    # (the collector may call the policy once more before collecting)
+    assert resets[-8:] == [True, False, False, False] * 2
+
+
+@pytest.mark.slow
+def test_compiled_matches_eager():
+    tiny = {"planning_horizon": 4, "num_samples": 8, "num_elites": 3, "iterations": 2}
+    eager = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=False)
+    compiled = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=True)
+    assert compiled._compile_kwargs == {} and eager._compile_kwargs is None
+    stepwise = ICEMPlanner(
+        FastPointMassEnv(), **tiny, seed=3, compile=True, compile_scope="step"
+    )
+    td = start_td()
+    for _ in range(2):
+        action = eager(td.clone())["action"]
+        torch.testing.assert_close(compiled(td.clone())["action"], action)
+        torch.testing.assert_close(stepwise(td.clone())["action"], action)
+
+
+# --------------------------------------------------------------------------
+# With the library's ObjectCentricModelEnv (ensemble imagination)
+def _object_spec(num_objects: int = 2):
+    return Composite(
+        agent=Composite(observation=Unbounded((10,))),
+        objects=Composite(
+            observation=Unbounded((num_objects, 12)),
+            goal=Unbounded((num_objects, 3)),
+            shape=(num_objects,),
+        ),
+    )
+
+
+def test_gnn_model_env_fast_path_matches_rollout(monkeypatch):
+    from ceeus_torchrl.envs import ObjectCentricModelEnv
+    from ceeus_torchrl.models import GNNEnsemble
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward, StackReward
+
+    torch.manual_seed(0)
+    model = GNNEnsemble(
+        agent_dim=10, object_dim=12, action_dim=4, hidden=16, ensemble_size=3
+    )
+    spec = _object_spec()
+    real = spec.rand()
+    kwargs = {"planning_horizon": 5, "num_samples": 12, "num_elites": 4, "seed": 0}
+    for reward in (EnsembleDisagreementReward(), StackReward()):
+        env = ObjectCentricModelEnv(
+            WorldModelWrapper(model, reward),
+            state_spec=spec,
+            action_spec=Bounded(-1.0, 1.0, (4,)),
+        )
+        fast = ICEMPlanner(env, **kwargs)
+        slow = ICEMPlanner(env, **kwargs, use_fast_path=False)
+        # The step-wise loop of compile_scope="step", without the compile cost.
+        monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
+        stepwise = ICEMPlanner(env, **kwargs, compile=True, compile_scope="step")
+        assert fast.use_fast_path and not slow.use_fast_path
+        for _ in range(2):
+            action = fast(real.clone())["action"]
+            torch.testing.assert_close(action, slow(real.clone())["action"])
+            torch.testing.assert_close(action, stepwise(real.clone())["action"])
+        assert stepwise._compiled_step is not None
+
+
+class _LinearMembers(torch.nn.Module):
+    """Member m moves the agent by ``gain[m] * action``; objects stay."""
+
+    def __init__(self, gains: tuple[float, ...]) -> None:
+        super().__init__()
+        self.gains = torch.tensor(gains)
+        self.ensemble_size = len(gains)
+
+    def forward(self, agent, objects, action):
+        step = self.gains[:, None] * action[..., None, :1]  # [*B, E, 1]
+        return torch.cat((agent[..., :1] + step, agent[..., 1:]), -1), objects
+
+
+class _PerMemberHeight(torch.nn.Module):
+    def forward(self, agent):
+        return agent[..., :1]  # [*B, E, 1], per member
+
+
+def test_ensemble_costs_are_member_means():
+    from ceeus_torchrl.envs import ObjectCentricModelEnv
+    from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
+
+    # Member 0 says +action raises the reward, member 1 (3x stronger) says the
+    # opposite: the member mean favours negative actions.
+    transition = TensorDictModule(
+        _LinearMembers((1.0, -3.0)),
+        [AGENT_OBS, OBJECTS_OBS, ACTION],
+        [AGENT_OBS, OBJECTS_OBS],
+    )
+    reward = TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])
+    env = ObjectCentricModelEnv(
+        WorldModelWrapper(transition, reward),
+        state_spec=_object_spec(),
+        action_spec=Bounded(-1.0, 1.0, (4,)),
+    )
+    assert env.ensemble_size == 2
+    for fast in (True, False):
+        planner = ICEMPlanner(
+            env,
+            planning_horizon=4,
+            num_samples=32,
+            num_elites=5,
+            seed=0,
+            use_fast_path=fast,
+        )
+        action = planner(_object_spec().zero())["action"]
+        assert float(action[0]) < -0.5

@@ -1,0 +1,170 @@
+"""End-to-end checks of the two recipes with ``budget=smoke`` (run as users run them)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+
+
+def run_recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / script), *overrides, "num_threads=1"],
+        cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def free_play(run_dir: Path, env: str, *extra: str) -> subprocess.CompletedProcess:
+    return run_recipe("cee_us.py", f"env={env}", "budget=smoke", f"output_dir={run_dir}", *extra)
+
+
+def load_state(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def playground_run(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("pg") / "run"
+    free_play(run_dir, "playground")
+    return run_dir
+
+
+@pytest.mark.slow
+def test_free_play_playground_writes_run_directory(playground_run: Path):
+    run = playground_run
+    assert (run / "config.yaml").is_file()
+    assert (run / "checkpoints" / "model_latest.pt").is_file()
+    assert (run / "checkpoints" / "model_iter_0002.pt").is_file()
+    assert (run / "resume" / "state.pt").is_file()
+    assert (run / "interaction_metrics.png").stat().st_size > 1000
+    scalars = run / "logs" / "scalars"
+    for name in ("rel_one_object_time", "rel_two_objects_time",
+                 "rel_more_than_two_objects_time", "rel_wall_time"):
+        rows = (scalars / "interaction" / f"{name}.csv").read_text().splitlines()
+        assert [int(r.split(",")[0]) for r in rows] == [0, 1]
+    assert (scalars / "train" / "loss.csv").is_file()
+    assert (scalars / "heldout" / "loss.csv").is_file()
+    state = load_state(run / "resume" / "state.pt")
+    assert state["iteration"] == 2
+    assert len(state["history"]) == 2
+
+
+@pytest.mark.slow
+def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
+    out = tmp_path / "zs"
+    proc = run_recipe("zero_shot.py", "env=playground", "task=push",
+                      f"checkpoint={playground_run}", "episodes=2",
+                      "task.episode_length=4", "planner.planning_horizon=4",
+                      "planner.num_samples=16", "planner.num_elites=4",
+                      "num_objects=6", f"output_dir={out}")
+    result = json.loads((out / "results.json").read_text())
+    assert result["task"] == "push" and result["num_objects"] == 6
+    assert result["episodes"] == 2 and len(result["scores"]) == 2
+    assert 0.0 <= result["success_mean"] <= 1.0
+    assert "| playground | push | 6 |" in (out / "results.md").read_text()
+    assert "success" in proc.stdout
+
+
+@pytest.mark.slow
+def test_free_play_and_zero_shot_construction(tmp_path: Path):
+    run = tmp_path / "run"
+    free_play(run, "construction")
+    rows = (run / "logs" / "scalars" / "interaction" / "rel_air_time.csv").read_text()
+    assert len(rows.splitlines()) == 2
+    out = tmp_path / "zs"
+    run_recipe("zero_shot.py", "env=construction", "task=stack", f"checkpoint={run}",
+               "episodes=1", "task.episode_length=3", "planner.planning_horizon=3",
+               "planner.num_samples=8", "planner.num_elites=2", f"output_dir={out}")
+    result = json.loads((out / "results.json").read_text())
+    assert result["task"] == "stack" and result["num_objects"] == 2
+    # a playground task on a construction model is refused
+    proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={run}",
+                      "episodes=1", f"output_dir={tmp_path / 'zs2'}", check=False)
+    assert proc.returncode != 0 and "trained in 'construction'" in proc.stderr
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_exactly(tmp_path: Path):
+    """A run killed after its first checkpoint and resumed ends like an uninterrupted run."""
+    extra = ("env.iterations=3",)
+    full = tmp_path / "full"
+    free_play(full, "playground", *extra)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=playground",
+         "budget=smoke", f"output_dir={killed}", "num_threads=1", *extra],
+        cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 600
+    while not (killed / "resume" / "state.pt").is_file():
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        assert time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = load_state(killed / "resume" / "state.pt")
+    assert first["iteration"] < 3
+
+    free_play(killed, "playground", *extra, "resume=true")
+    a = load_state(full / "resume" / "state.pt")
+    b = load_state(killed / "resume" / "state.pt")
+    assert a["iteration"] == b["iteration"] == 3
+    assert [h["buffer_size"] for h in a["history"]] == [h["buffer_size"] for h in b["history"]]
+    for key, value in a["model"].items():
+        torch.testing.assert_close(b["model"][key], value, msg=f"model entry {key} differs")
+    # the CSV logs hold each iteration once
+    rows = (killed / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2]
+
+
+def test_bad_config_values_fail_at_start_up(tmp_path: Path):
+    cases = {
+        "planner.num_elites=500": "planner.num_elites",
+        "planner.momentum=1.5": "planner.momentum",
+        "device=tpu": "device",
+        "model.ensemble_size=1": "model.ensemble_size",
+        "planner.horizon=10": "horizon",  # misspelled key
+    }
+    for override, named in cases.items():
+        proc = run_recipe("cee_us.py", "env=playground", "budget=smoke",
+                          f"output_dir={tmp_path / 'bad'}", override, check=False)
+        assert proc.returncode != 0, override
+        assert named in proc.stderr, (override, proc.stderr[-2000:])
+
+
+def test_unknown_env_group_option_is_refused(tmp_path: Path):
+    proc = run_recipe("cee_us.py", "env=playgrond", f"output_dir={tmp_path}", check=False)
+    assert proc.returncode != 0 and "playground" in proc.stderr
+
+
+def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
+                      f"output_dir={tmp_path / 'zs'}", check=False)
+    assert proc.returncode != 0 and "cannot be loaded" in proc.stderr
+
+    run = tmp_path / "run"
+    (run / "resume" / "buffer").mkdir(parents=True)
+    (run / "resume" / "state.pt").write_bytes(b"\x00garbage")
+    proc = run_recipe("cee_us.py", "env=playground", "budget=smoke", f"output_dir={run}",
+                      check=False)
+    assert proc.returncode != 0 and "corrupt" in proc.stderr
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])

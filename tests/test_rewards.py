@@ -1,0 +1,225 @@
+"""Tests of the disagreement and task reward modules (ceeus_torchrl.rewards)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS
+from ceeus_torchrl.rewards import (
+    EnsembleDisagreementReward,
+    FlipReward,
+    PickAndPlaceReward,
+    PushReward,
+    StackReward,
+    ThrowReward,
+    pick_and_place_reward,
+    push_reward,
+    task_reward,
+)
+
+
+def state_td(
+    agent: torch.Tensor, objects: torch.Tensor, goal: torch.Tensor | None = None
+) -> TensorDict:
+    batch = agent.shape[:-2]
+    td = TensorDict({AGENT_OBS: agent, OBJECTS_OBS: objects}, batch_size=batch)
+    if goal is not None:
+        td.set(OBJECTS_GOAL, goal)
+    return td
+
+
+# --------------------------------------------------------------------------
+# Disagreement
+def test_disagreement_zero_when_members_agree():
+    agent = torch.randn(3, 1, 10).expand(3, 5, 10)
+    objects = torch.randn(3, 1, 4, 12).expand(3, 5, 4, 12)
+    out = EnsembleDisagreementReward()(state_td(agent, objects))["reward"]
+    assert out.shape == (3, 1)
+    assert torch.equal(out, torch.zeros(3, 1))
+
+
+def test_disagreement_is_unbiased_std_summed_and_grows():
+    torch.manual_seed(0)
+    agent = torch.randn(2, 5, 10)
+    objects = torch.randn(2, 5, 4, 12)
+    out = EnsembleDisagreementReward()(state_td(agent, objects))["reward"]
+    expected = agent.std(1).sum(-1) + objects.std(1).sum((-1, -2))
+    torch.testing.assert_close(out.squeeze(-1), expected)
+    var = EnsembleDisagreementReward("var")(state_td(agent, objects))["reward"]
+    torch.testing.assert_close(
+        var.squeeze(-1), agent.var(1).sum(-1) + objects.var(1).sum((-1, -2))
+    )
+    # Scaling the spread scales the reward (std linearly, var quadratically).
+    centre_a, centre_o = agent.mean(1, keepdim=True), objects.mean(1, keepdim=True)
+    wide = state_td(
+        centre_a + 3 * (agent - centre_a), centre_o + 3 * (objects - centre_o)
+    )
+    torch.testing.assert_close(EnsembleDisagreementReward()(wide)["reward"], 3 * out)
+    torch.testing.assert_close(
+        EnsembleDisagreementReward("var")(wide)["reward"], 9 * var
+    )
+
+
+def test_disagreement_normalized_space_and_options():
+    torch.manual_seed(1)
+    agent = torch.randn(4, 5, 10)
+    objects = torch.randn(4, 5, 3, 12)
+    a_scale, o_scale = torch.rand(10) + 0.5, torch.rand(12) + 0.5
+    out = EnsembleDisagreementReward(
+        space="normalized", agent_scale=a_scale, object_scale=o_scale
+    )
+    expected = (agent / a_scale).std(1).sum(-1) + (objects / o_scale).std(1).sum(
+        (-1, -2)
+    )
+    torch.testing.assert_close(
+        out(state_td(agent, objects))["reward"].squeeze(-1), expected
+    )
+    only_objects = EnsembleDisagreementReward(use_agent=False)
+    assert only_objects.in_keys == [OBJECTS_OBS]
+    torch.testing.assert_close(
+        only_objects.module(objects).squeeze(-1), objects.std(1).sum((-1, -2))
+    )
+    with pytest.raises(ValueError, match="agent_scale"):
+        EnsembleDisagreementReward(space="normalized")
+    with pytest.raises(ValueError, match="disagreement"):
+        EnsembleDisagreementReward("iqr")
+    with pytest.raises(ValueError, match="member"):
+        EnsembleDisagreementReward().module(agent[:, :1], objects[:, :1])
+
+
+def test_disagreement_fast_path_signature():
+    """The inner module takes the in_keys tensors positionally (CONTRACT)."""
+    reward = EnsembleDisagreementReward()
+    assert reward.in_keys == [AGENT_OBS, OBJECTS_OBS] and reward.out_keys == ["reward"]
+    agent, objects = torch.randn(7, 2, 5, 10), torch.randn(7, 2, 5, 4, 12)
+    assert reward.module(agent, objects).shape == (7, 2, 1)
+
+
+# --------------------------------------------------------------------------
+# Task rewards on hand-built states (E = 2 members)
+def test_push_reward_member_mean():
+    objects = torch.zeros(3, 2, 4, 6)
+    objects[:, 1, :, 0] = 1.0  # member 1 predicts every object 1 m away in x
+    goal = torch.zeros(3, 2, 4, 2)
+    out = PushReward()(state_td(torch.zeros(3, 2, 4), objects, goal))["reward"]
+    # member 0: 4 * -0.23; member 1: 4 * -1.
+    torch.testing.assert_close(out, torch.full((3, 1), (-0.92 - 4.0) / 2))
+    torch.testing.assert_close(
+        out.squeeze(-1), push_reward(objects[..., :2], goal).mean(-1)
+    )
+    orig = PushReward(form="original")(state_td(torch.zeros(3, 2, 4), objects, goal))[
+        "reward"
+    ]
+    expected = (
+        -(torch.tensor(0.23**2 * 8).sqrt() + torch.tensor(1.0 * 4 + 0.23**2 * 4).sqrt())
+        / 2
+    )
+    torch.testing.assert_close(orig, expected.expand(3, 1))
+
+
+def test_pick_and_place_reward():
+    objects = torch.zeros(2, 4, 12)
+    objects[0, 0, 2] = 0.5  # member 0: block 0 half a metre above its goal
+    goal = torch.zeros(2, 4, 3)
+    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[])
+    out = PickAndPlaceReward()(td)["reward"]
+    torch.testing.assert_close(
+        out, torch.tensor([(-(0.5 + 3 * 0.025) - 4 * 0.025) / 2])
+    )
+    torch.testing.assert_close(
+        out, pick_and_place_reward(objects, goal).mean(-1, keepdim=True)
+    )
+
+
+def test_throw_reward():
+    objects = torch.zeros(1, 2, 12)
+    goal = torch.zeros(1, 2, 3)
+    goal[..., 1, 0] = 1.0  # block 1 is 1 m short of its site in x
+    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[])
+    out = ThrowReward()(td)["reward"]
+    expected = -1.0 + 1e-3 * (math.exp(-0.5) - 1.0)
+    torch.testing.assert_close(out, torch.tensor([expected]))
+
+
+def test_stack_reward_next_block_context():
+    n = 3
+    goal = torch.zeros(2, n, 3)
+    goal[..., :, 2] = torch.tensor([0.0, 0.05, 0.10])  # one tower
+    real = torch.zeros(2, n, 12)
+    real[..., :, 0] = torch.tensor([0.0, 0.3, 0.6])  # block 0 in place, 1 and 2 aside
+    real[..., 1:, 2] = 0.0
+    agent = torch.zeros(2, 10)
+    agent[..., :3] = torch.tensor([0.3, 0.0, 0.2])
+    reward = StackReward()
+    state = {AGENT_OBS: agent, OBJECTS_OBS: real, OBJECTS_GOAL: goal}
+    reward.reset_context(state)
+    assert int(reward.next_block) == 1  # next block to stack is block 1
+    out = reward(state_td(agent.unsqueeze(0), real.unsqueeze(0), goal.unsqueeze(0)))[
+        "reward"
+    ]
+    # two unsolved blocks; gripper 0.2 m above block 1.
+    torch.testing.assert_close(out, torch.tensor([[-2.0 - 0.01 * 0.2]]))
+    # A predicted state with block 1 stacked: the shaping is masked (D17).
+    pred = real.clone()
+    pred[..., 1, :3] = torch.tensor([0.0, 0.0, 0.05])
+    out = reward(state_td(agent.unsqueeze(0), pred.unsqueeze(0), goal.unsqueeze(0)))[
+        "reward"
+    ]
+    torch.testing.assert_close(out, torch.tensor([[-1.0]]))
+    unmasked = StackReward(mask_shaping=False)
+    unmasked.reset_context(state)
+    out = unmasked(state_td(agent.unsqueeze(0), pred.unsqueeze(0), goal.unsqueeze(0)))[
+        "reward"
+    ]
+    torch.testing.assert_close(
+        out, torch.tensor([[-1.0 - 0.01 * math.sqrt(0.3**2 + 0.15**2)]])
+    )
+    # A complete tower: the shaping target is the resting position (0, 0, 0).
+    done = torch.zeros(2, n, 12)
+    done[..., :, 2] = goal[..., :, 2]
+    reward.reset_context({AGENT_OBS: agent, OBJECTS_OBS: done, OBJECTS_GOAL: goal})
+    assert int(reward.next_block) == n
+    out = reward(state_td(agent.unsqueeze(0), done.unsqueeze(0), goal.unsqueeze(0)))[
+        "reward"
+    ]
+    torch.testing.assert_close(
+        out, torch.tensor([[-0.01 * math.sqrt(0.3**2 + 0.2**2)]])
+    )
+    reward.reset()
+    with pytest.raises(RuntimeError, match="reset_context"):
+        reward(state_td(agent.unsqueeze(0), done.unsqueeze(0), goal.unsqueeze(0)))
+
+
+def test_flip_reward_and_context():
+    objects = torch.zeros(2, 2, 12)
+    objects[..., 0, 3] = math.pi / 2  # block 0 flipped
+    goal = torch.zeros(2, 2, 3)
+    goal[..., 0] = math.pi / 2
+    agent = torch.zeros(2, 10)
+    agent[..., :3] = torch.tensor([0.1, 0.0, 0.0])
+    td = state_td(agent.unsqueeze(0), objects.unsqueeze(0), goal.unsqueeze(0))
+    out = FlipReward(initial_gripper_pos=(0.0, 0.0, 0.0))(td)["reward"]
+    torch.testing.assert_close(out, torch.tensor([[-1.0 - 0.001 * 0.1]]))
+    captured = FlipReward()
+    captured.reset_context({AGENT_OBS: agent})
+    torch.testing.assert_close(captured(td)["reward"], torch.tensor([[-1.0]]))
+    captured.reset()
+    with pytest.raises(RuntimeError, match="initial_gripper_pos"):
+        captured(td)
+
+
+def test_task_reward_factory_and_real_states():
+    assert isinstance(task_reward("push"), PushReward)
+    assert isinstance(task_reward("multitower"), StackReward)
+    assert isinstance(task_reward("pick_and_place", threshold=0.03), PickAndPlaceReward)
+    with pytest.raises(ValueError, match="task"):
+        task_reward("juggle")
+    # members=False scores real states [*B, N, d] directly.
+    objects, goal = torch.zeros(6, 4, 12), torch.zeros(6, 4, 3)
+    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[6])
+    out = PickAndPlaceReward(members=False)(td)["reward"]
+    torch.testing.assert_close(out, torch.full((6, 1), -0.1))
