@@ -20,10 +20,10 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
 from torchrl.collectors import Collector, RandomPolicy
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.record.loggers import get_logger
+from tqdm import tqdm
 
 import utils
 
@@ -66,17 +66,19 @@ def main(cfg: DictConfig) -> None:
     steps_per_iteration = cfg.env.episodes_per_iteration * cfg.env.episode_length
     total_steps = cfg.env.iterations * steps_per_iteration
     buffer = TensorDictReplayBuffer(
-        storage=LazyMemmapStorage(total_steps, scratch_dir=run_dir / "buffer_storage")
+        # existsok: a resumed run refills the live storage from its checkpoint.
+        storage=LazyMemmapStorage(
+            total_steps, scratch_dir=run_dir / "buffer_storage", existsok=True
+        )
     )
     heldout = utils.random_episodes(
         cfg.env, cfg.heldout_episodes, device=device, seed=cfg.seed + 10_000
     )
 
-    start_iteration, history, logger_state = 0, [], None
+    start_iteration, history, logger_state, planner_state = 0, [], None, None
     if resume is not None:
-        start_iteration, history, logger_state = utils.load_resume_state(
-            resume, model=model, trainer=trainer, planner=planner, env=env, buffer=buffer,
-            env_name=cfg.env.name,
+        start_iteration, history, logger_state, planner_state = utils.load_resume_state(
+            resume, model=model, trainer=trainer, env=env, buffer=buffer, env_name=cfg.env.name
         )
         utils.truncate_csv_logs(run_dir / "logs", start_iteration)
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs",
@@ -94,6 +96,8 @@ def main(cfg: DictConfig) -> None:
         total_frames=(cfg.env.iterations - start_iteration) * steps_per_iteration,
         device=device,
     )
+    if planner_state is not None:  # after the collector, which calls the policy once
+        planner.load_planning_state(planner_state)
     progress = tqdm(
         total=cfg.env.iterations, initial=start_iteration, desc=f"CEE-US {cfg.env.name}"
     )

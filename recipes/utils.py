@@ -249,8 +249,8 @@ def make_world_model(cfg: Mapping, env):
     from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble
 
     dims = env_dims(env)
-    common = dict(hidden=cfg["hidden"], num_layers=cfg["num_layers"],
-                  ensemble_size=cfg["ensemble_size"], init=cfg["init"])
+    common = {"hidden": cfg["hidden"], "num_layers": cfg["num_layers"],
+              "ensemble_size": cfg["ensemble_size"], "init": cfg["init"]}
     if cfg["name"] == "gnn":
         return GNNEnsemble(**dims, message_passing_rounds=cfg["message_passing_rounds"],
                            **common)
@@ -258,7 +258,7 @@ def make_world_model(cfg: Mapping, env):
     return MLPEnsemble(**dims, num_objects=num_objects, **common)
 
 
-def make_planner(cfg: Mapping, env, model, reward, *, seed: int):
+def make_planner(cfg: Mapping, env, model, reward, *, seed: int, **kwargs):
     """iCEM over the model env built from ``env``'s specs and ``WorldModelWrapper(model, reward)``."""
     from torchrl.modules import WorldModelWrapper
 
@@ -266,7 +266,17 @@ def make_planner(cfg: Mapping, env, model, reward, *, seed: int):
     from ceeus_torchrl.planners import ICEMPlanner
 
     model_env = ObjectCentricModelEnv.from_env(env, WorldModelWrapper(model, reward))
-    return ICEMPlanner(model_env, **planner_kwargs(cfg), seed=seed)
+    return ICEMPlanner(model_env, **planner_kwargs(cfg), seed=seed, **kwargs)
+
+
+def task_reward_context(task: str, env) -> dict:
+    """Task-reward arguments that come from the real env's set-up."""
+    if task == "flip":
+        return {"initial_gripper_pos": torch.as_tensor(env.base_env.initial_gripper_pos,
+                                                       dtype=torch.float32)}
+    if task == "throw":
+        return {"height_threshold": float(env.base_env.height_offset)}
+    return {}
 
 
 def make_disagreement_reward(cfg: Mapping, model):
@@ -279,9 +289,9 @@ def make_disagreement_reward(cfg: Mapping, model):
           "'raw' or 'normalized'")
     scales = {}
     if cfg["space"] == "normalized":
-        # The state normalisers' ``scale`` buffers are updated in place by training.
-        scales = {"agent_scale": model.module.agent_norm.scale,
-                  "object_scale": model.module.object_norm.scale}
+        # The model's output (delta) normaliser scales, updated in place by training.
+        scales = {"agent_scale": model.module.agent_delta_norm.scale,
+                  "object_scale": model.module.object_delta_norm.scale}
     return EnsembleDisagreementReward(cfg["disagreement"], cfg["space"], **scales)
 
 
@@ -368,11 +378,9 @@ def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
 
 def short_postfix(metrics: Mapping[str, float]) -> dict[str, str]:
     """A few numbers for the progress bar."""
-    out = {}
-    for key, value in metrics.items():
-        if key.startswith(("interaction/rel_one", "train/loss", "heldout/loss")):
-            out[key.split("/")[-1][:12]] = f"{value:.3g}"
-    return out
+    shown = {"interaction/rel_one_object_time": "one_obj", "train/loss": "loss",
+             "heldout/loss": "heldout", "time/planning": "plan_s"}
+    return {label: f"{metrics[key]:.3g}" for key, label in shown.items() if key in metrics}
 
 
 def record_video(env, policy, steps: int, path: Path, logger=None) -> None:
@@ -408,20 +416,21 @@ def _rng_state(env, planner) -> dict:
         # numpy's state holds an array: stored as a tensor so weights_only loading works.
         "numpy": _numpy_state_to_tensors(np.random.get_state()),
         "python": random.getstate(),
-        "env": env.base_env._rng.bit_generator.state,
-        "planner": planner.generator_states(),
+        # The collector has already reset the env for the next episode: store the
+        # generator as it was before that reset, so the resumed run redraws it.
+        "env": env.base_env.last_reset_rng_state,
+        "planner": planner.planning_state(),
     }
 
 
-def _set_rng_state(state: Mapping, env, planner) -> None:
+def _set_rng_state(state: Mapping, env) -> None:
     import random
 
     torch.set_rng_state(state["torch"])
     name, keys, pos, has_gauss, cached = state["numpy"]
     np.random.set_state((name, keys.numpy(), pos, has_gauss, cached))
     random.setstate(state["python"])
-    env.base_env._rng.bit_generator.state = state["env"]
-    planner.set_generator_states(state["planner"])
+    env.base_env.set_rng_state(state["env"])
 
 
 def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, planner,
@@ -479,12 +488,15 @@ def find_resume_state(run_dir: Path) -> Path | None:
     return None
 
 
-def load_resume_state(folder: Path, *, model, trainer, planner, env, buffer,
-                      env_name: str) -> tuple[int, list[dict], dict | None]:
-    """Restore a run from ``folder``.
+def load_resume_state(folder: Path, *, model, trainer, env, buffer,
+                      env_name: str) -> tuple[int, list[dict], dict | None, dict]:
+    """Restore a run from ``folder`` (all but the planner, see below).
 
     Returns:
-        The next iteration, the metric history and the logger state.
+        The next iteration, the metric history, the logger state and the
+        planner state. Restore the planner with ``load_planning_state`` only
+        after building the collector: the collector runs the policy once when
+        it is built, which would advance the restored generators.
     """
     try:
         state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
@@ -498,9 +510,9 @@ def load_resume_state(folder: Path, *, model, trainer, planner, env, buffer,
         )
     model.load_state_dict(state["model"])
     trainer.load_state_dict(state["trainer"])
-    _set_rng_state(state["rng"], env, planner)
+    _set_rng_state(state["rng"], env)
     buffer.loads(folder / "buffer")
-    return state["iteration"], list(state["history"]), state["logger"]
+    return state["iteration"], list(state["history"]), state["logger"], state["rng"]["planner"]
 
 
 def truncate_csv_logs(log_dir: Path, start_iteration: int) -> None:

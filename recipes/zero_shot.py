@@ -20,10 +20,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-import utils
 from ceeus_torchrl.metrics import TASK_SCORING, episode_score
 from ceeus_torchrl.models import load_world_model
 from ceeus_torchrl.rewards import task_reward
+
+import utils
 
 
 def validate(cfg: DictConfig) -> None:
@@ -81,8 +82,12 @@ def main(cfg: DictConfig) -> None:
 
     env = utils.make_env(cfg.env, task=cfg.task.name, device=device, seed=cfg.seed,
                          num_objects=num_objects, max_episode_steps=cfg.task.episode_length)
-    reward = task_reward(cfg.task.name).to(device)
-    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed)
+    # Paper §B: each member's trajectory cost is reduced over time first, then the
+    # costs are averaged over members (matters for cost_along_trajectory=best).
+    reward = task_reward(cfg.task.name, member_mean=False,
+                         **utils.task_reward_context(cfg.task.name, env)).to(device)
+    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed,
+                                 ensemble_reduction="trajectory")
 
     scoring = TASK_SCORING[cfg.task.name]
     scores, frames = [], []

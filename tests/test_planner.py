@@ -681,3 +681,43 @@ def test_ensemble_costs_are_member_means():
         )
         action = planner(_object_spec().zero())["action"]
         assert float(action[0]) < -0.5
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_ensemble_reduction_step_vs_trajectory(fast):
+    from ceeus_torchrl.envs import ObjectCentricModelEnv
+    from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
+
+    transition = TensorDictModule(
+        _LinearMembers((1.0, -3.0)),
+        [AGENT_OBS, OBJECTS_OBS, ACTION],
+        [AGENT_OBS, OBJECTS_OBS],
+    )
+    reward = TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])
+    env = ObjectCentricModelEnv(
+        WorldModelWrapper(transition, reward),
+        state_spec=_object_spec(),
+        action_spec=Bounded(-1.0, 1.0, (4,)),
+    )
+    horizon = 4
+    actions = torch.ones(1, 2, horizon, 4)
+    actions[0, 1] = -1.0  # constant +1 and constant -1
+    td = _object_spec().zero().unsqueeze(0)
+    costs = {}
+    for mode in ("step", "trajectory"):
+        planner = ICEMPlanner(
+            env,
+            planning_horizon=horizon,
+            num_samples=4,
+            num_elites=2,
+            cost_along_trajectory="best",
+            ensemble_reduction=mode,
+            use_fast_path=fast,
+        )
+        costs[mode] = planner._make_evaluator(td, 1)(actions)
+    # Member heights after t steps: t*a and -3*t*a.  "step": best step of the
+    # member mean (-t*a); "trajectory": mean over members of each one's best.
+    torch.testing.assert_close(costs["step"], torch.tensor([[1.0, -4.0]]))
+    torch.testing.assert_close(costs["trajectory"], torch.tensor([[-0.5, -5.5]]))
+    with pytest.raises(ValueError, match="ensemble_reduction"):
+        ICEMPlanner(env, ensemble_reduction="median")

@@ -223,3 +223,13 @@ def test_task_reward_factory_and_real_states():
     td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[6])
     out = PickAndPlaceReward(members=False)(td)["reward"]
     torch.testing.assert_close(out, torch.full((6, 1), -0.1))
+
+
+def test_per_member_output_option():
+    objects = torch.zeros(3, 2, 4, 12)
+    objects[:, 1, 0, 0] = 1.0
+    goal = torch.zeros(3, 2, 4, 3)
+    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[3])
+    per_member = PickAndPlaceReward(member_mean=False)(td)["reward"]
+    assert per_member.shape == (3, 2, 1)
+    torch.testing.assert_close(per_member.mean(-2), PickAndPlaceReward()(td)["reward"])

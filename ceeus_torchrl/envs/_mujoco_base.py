@@ -9,6 +9,7 @@ subclass builds its MuJoCo model and implements four small hooks.
 from __future__ import annotations
 
 import abc
+import copy
 
 import mujoco
 import numpy as np
@@ -63,6 +64,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         self.num_objects = int(num_objects)
         self.max_episode_steps = int(max_episode_steps)
         self._rng = np.random.default_rng(seed)
+        self.last_reset_rng_state: dict | None = None
         self._elapsed_steps = 0
         self._renderer: mujoco.Renderer | None = None
         if seed is not None:
@@ -110,6 +112,14 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
+    def rng_state(self) -> dict:
+        """The state of the env's own generator (plain ints and strings)."""
+        return copy.deepcopy(self._rng.bit_generator.state)
+
+    def set_rng_state(self, state: dict) -> None:
+        """Restore a state from :meth:`rng_state` or :attr:`last_reset_rng_state`."""
+        self._rng.bit_generator.state = copy.deepcopy(state)
+
     def _observation_td(self) -> tuple[TensorDict, dict[str, torch.Tensor]]:
         arrays = self._observation()
         tensors = {
@@ -131,6 +141,9 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         return td, tensors
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        # Restoring this state and resetting again reproduces the latest reset
+        # exactly: an exact resume needs it, since collectors reset eagerly.
+        self.last_reset_rng_state = self.rng_state()
         self._reset_simulation()
         self._elapsed_steps = 0
         td, _ = self._observation_td()

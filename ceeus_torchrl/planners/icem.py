@@ -49,6 +49,9 @@ _COSTS = ("sum", "best")
 _EXECUTE = ("mean", "best")
 _SHIFT_MODES = ("overwrite", "append")
 _RESET_KEYS: tuple[NestedKey, ...] = ("is_init", "_reset", "reset", "done")
+_REWARD_PER_MEMBER = (
+    "reward_per_member"  # ObjectCentricModelEnv's per-member reward key
+)
 
 
 # Per-phase controller settings, paper Tables S3/S4 (``method.md`` §7.4). Only
@@ -171,11 +174,12 @@ class ICEMPlanner(MPCPlannerBase):
     reduction) is wrapped in ``torch.compile``. The default (``None``) compiles
     only on CUDA, where planning is launch-bound. On CPU compiling pays off in
     long runs only: with the CONSTRUCTION GNN one planning call went from
-    2.0 s to 0.83 s (1 thread), but the first call compiled for minutes on a
-    loaded 2-core machine, since the whole H-step loop is unrolled
-    (``compile_scope="rollout"``, the fastest). ``compile_scope="step"``
-    compiles one model step and loops in Python: about 30× less to compile,
-    somewhat slower per call; it calls ``env.transition_model`` /
+    1.7 s to 0.75 s (1 thread; 1.3 s to 0.57 s with 2), but the first call
+    compiled for 2-4 minutes on a loaded 2-core machine (about 20 s once
+    inductor's on-disk cache holds it), since the whole H-step loop is
+    unrolled (``compile_scope="rollout"``, the fastest). ``compile_scope="step"``
+    compiles one model step and loops in Python: 9-12 s to compile, about
+    20 % slower per call; it calls ``env.transition_model`` /
     ``env.reward_model`` directly (``ObjectCentricModelEnv``). A dict is
     passed to ``torch.compile`` as keyword arguments (e.g.
     ``{"mode": "reduce-overhead"}`` for CUDA graphs, with the rollout scope).
@@ -225,6 +229,15 @@ class ICEMPlanner(MPCPlannerBase):
             torch's global generator (so ``torch.manual_seed`` makes it reproducible).
         compile: see above; ``None`` = compile on CUDA only.
         compile_scope: ``"rollout"`` (whole H-step rollout) or ``"step"`` (one model step).
+        ensemble_reduction: how member costs are combined. ``"step"``
+            (default, CONTRACT): the reward module's member-mean reward per
+            step, reduced over time. ``"trajectory"`` (paper §B and the
+            original): each member's cost is reduced over time first, then the
+            members are averaged; it needs reward modules that write
+            per-member rewards ``[*B, E, 1]`` (e.g. ``task_reward(...,
+            member_mean=False)``; with member-mean rewards nothing changes)
+            and ``env.transition_model`` / ``env.reward_model``. The two agree
+            for ``cost_along_trajectory="sum"`` and differ for ``"best"``.
         use_fast_path: ``None`` = use ``imagine`` when the env has it; ``False``
             forces ``env.rollout``; ``True`` requires ``imagine``.
 
@@ -290,6 +303,7 @@ class ICEMPlanner(MPCPlannerBase):
         seed: int | None = None,
         compile: bool | Mapping[str, Any] | None = None,
         compile_scope: Literal["rollout", "step"] = "rollout",
+        ensemble_reduction: Literal["step", "trajectory"] = "step",
         use_fast_path: bool | None = None,
     ) -> None:
         super().__init__(env=env, action_key=action_key)
@@ -437,13 +451,26 @@ class ICEMPlanner(MPCPlannerBase):
             raise ValueError(
                 f"ICEMPlanner: compile_scope must be 'rollout' or 'step', got {compile_scope!r}"
             )
-        if compile_scope == "step" and self._compile_kwargs is not None:
+        if ensemble_reduction not in ("step", "trajectory"):
+            raise ValueError(
+                "ICEMPlanner: ensemble_reduction must be 'step' or 'trajectory', "
+                f"got {ensemble_reduction!r}"
+            )
+        self.compile_scope = compile_scope
+        self.ensemble_reduction = ensemble_reduction
+        # The planner's own tensor loop (instead of env.imagine) keeps per-member
+        # rewards and allows compiling a single step.
+        self._own_loop = self.use_fast_path and (
+            ensemble_reduction == "trajectory"
+            or (compile_scope == "step" and self._compile_kwargs is not None)
+        )
+        if self._own_loop:
             for attr in ("transition_model", "reward_model"):
                 if not hasattr(env, attr):
                     raise ValueError(
-                        f"ICEMPlanner: compile_scope='step' needs env.{attr} (ObjectCentricModelEnv)"
+                        f"ICEMPlanner: compile_scope='step' and ensemble_reduction='trajectory' "
+                        f"need env.{attr} (ObjectCentricModelEnv)"
                     )
-        self.compile_scope = compile_scope
 
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64).item())
@@ -496,6 +523,31 @@ class ICEMPlanner(MPCPlannerBase):
             gen.manual_seed(self._seed + len(self._generators))
             self._generators.append(gen)
         return self._generators[index]
+
+    def planning_state(self) -> dict[str, Any]:
+        """Everything an exact resume needs: generator states and the warm start.
+
+        The result holds only tensors, numbers and ``None``, so it can be saved
+        with ``torch.save`` and loaded with ``weights_only=True``.
+        """
+        return {
+            "seed": self._seed,
+            "generators": [g.get_state() for g in self._generators],
+            "mean": self._mean,
+            "elites": self._elites,
+            "has_elites": self._has_elites,
+            "batch_shape": None if self._batch_shape is None else list(self._batch_shape),
+        }
+
+    def load_planning_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`planning_state` returned."""
+        self.set_seed(state["seed"])
+        for index, gen_state in enumerate(state["generators"]):
+            self._generator(index).set_state(gen_state)
+        self._mean, self._elites = state["mean"], state["elites"]
+        self._has_elites = state["has_elites"]
+        shape = state["batch_shape"]
+        self._batch_shape = None if shape is None else torch.Size(shape)
 
     def _initial_mean(self, batch: int) -> torch.Tensor:
         return self._mid.expand(
@@ -602,14 +654,16 @@ class ICEMPlanner(MPCPlannerBase):
         if isinstance(r, (tuple, list)):
             r = r[0]
         if r.dim() == action.dim() + 1:  # per member [*B, E, 1]
+            if self.ensemble_reduction == "trajectory":
+                return nxt, r.squeeze(-1)  # [*B, E]
             r = r.mean(-2)
         return nxt, r.squeeze(-1)
 
-    def _stepwise_rollout(
+    def _own_rollout(
         self, state: dict[NestedKey, torch.Tensor], actions: torch.Tensor
     ) -> torch.Tensor:
-        """The fast-path rollout with one compiled model step per horizon step."""
-        assert self._compiled_step is not None
+        """The planner's own tensor loop over :meth:`_model_step` (or its compiled form)."""
+        step = self._compiled_step or self._model_step
         batch, num = actions.shape[:2]
         # Contiguous copies: the first step then has the same strides as the
         # later ones, so the step compiles once.
@@ -622,9 +676,10 @@ class ICEMPlanner(MPCPlannerBase):
             reset_context(dict(tensors))
         rewards = []
         for t in range(actions.shape[2]):
-            tensors, r = self._compiled_step(tensors, actions[:, :, t])
+            tensors, r = step(tensors, actions[:, :, t])
             rewards.append(r)
-        return self._reduce_rewards(torch.stack(rewards, -1))
+        # [Bf, n, H] or, with per-member rewards, [Bf, n, H, E].
+        return self._reduce_rewards(torch.stack(rewards, 2))
 
     def _make_evaluator(
         self, tensordict: TensorDictBase, batch: int
@@ -636,12 +691,13 @@ class ICEMPlanner(MPCPlannerBase):
                 first = next(iter(state.values()), None)
                 if first is not None and first.dim() >= 2:
                     self._inferred_ensemble = int(first.shape[1])
+            base_rollout = self._own_rollout if self._own_loop else self._fast_rollout
             if self._compile_kwargs is None:
-                rollout = self._fast_rollout
+                rollout = base_rollout
             elif self.compile_scope == "rollout":
                 if self._compiled_rollout is None:
                     self._compiled_rollout = torch.compile(
-                        self._fast_rollout, **self._compile_kwargs
+                        base_rollout, **self._compile_kwargs
                     )
                 rollout = self._compiled_rollout
             else:
@@ -649,7 +705,7 @@ class ICEMPlanner(MPCPlannerBase):
                     self._compiled_step = torch.compile(
                         self._model_step, **self._compile_kwargs
                     )
-                rollout = self._stepwise_rollout
+                rollout = self._own_rollout
 
             def evaluate(actions: torch.Tensor) -> torch.Tensor:
                 return rollout(state, actions)
@@ -684,10 +740,24 @@ class ICEMPlanner(MPCPlannerBase):
                 raise ValueError(
                     "ICEMPlanner: env.rollout stopped before the planning horizon"
                 )
-            reward = _mask_post_done_reward(
-                rollout, reward_key=self.reward_key, done_key=done_keys, time_dim=2
+            horizon = self.planning_horizon
+            per_member = self.ensemble_reduction == "trajectory" and (
+                ("next", _REWARD_PER_MEMBER) in rollout.keys(True)
             )
-            reward = reward.reshape(batch, num, self.planning_horizon, -1).sum(-1)
+            if not per_member:
+                reward = _mask_post_done_reward(
+                    rollout, reward_key=self.reward_key, done_key=done_keys, time_dim=2
+                )
+                reward = reward.reshape(batch, num, horizon, -1).sum(-1)
+            else:
+                # [Bf, n, H, E, 1] -> [Bf, n, H, E], zero after the first done.
+                reward = rollout.get(("next", _REWARD_PER_MEMBER))
+                reward = reward.reshape(batch, num, horizon, -1)
+                done = rollout.get(("next", "done"), None)
+                if done is not None:
+                    flag = done.reshape(batch, num, horizon, -1).any(-1).long()
+                    after = (flag.cumsum(2) > flag).unsqueeze(-1)
+                    reward = reward.masked_fill(after, 0.0)
             return self._reduce_rewards(reward)
 
         return evaluate_rollout

@@ -42,17 +42,18 @@ from ceeus_torchrl.rewards.construction import (
 from ceeus_torchrl.rewards.playground import PUSH_REWARD_THRESHOLD, push_reward
 
 
-def _member_mean(reward: torch.Tensor, members: bool) -> torch.Tensor:
-    """``[*B, E]`` -> ``[*B, 1]`` (or ``[*B]`` -> ``[*B, 1]`` without members)."""
-    if members:
-        return reward.mean(-1, keepdim=True)
-    return reward.unsqueeze(-1)
-
-
 class _TaskNet(nn.Module):
-    """Inner tensor module; ``members`` says whether inputs carry the E dim."""
+    """Inner tensor module; ``members`` says whether inputs carry the E dim,
+    ``member_mean`` whether the output is reduced over it."""
 
     members: bool = True
+    member_mean: bool = True
+
+    def _out(self, reward: torch.Tensor) -> torch.Tensor:
+        """``[*B, E]`` -> ``[*B, 1]`` (member mean) or ``[*B, E, 1]``; ``[*B]`` -> ``[*B, 1]``."""
+        if self.members and self.member_mean:
+            return reward.mean(-1, keepdim=True)
+        return reward.unsqueeze(-1)
 
 
 class _PushNet(_TaskNet):
@@ -65,7 +66,7 @@ class _PushNet(_TaskNet):
         reward = push_reward(
             objects[..., :2], goal[..., :2], form=self.form, threshold=self.threshold
         )
-        return _member_mean(reward, self.members)
+        return self._out(reward)
 
 
 class _PickAndPlaceNet(_TaskNet):
@@ -75,7 +76,7 @@ class _PickAndPlaceNet(_TaskNet):
 
     def forward(self, objects: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         reward = pick_and_place_reward(objects, goal, threshold=self.threshold)
-        return _member_mean(reward, self.members)
+        return self._out(reward)
 
 
 class _ThrowNet(_TaskNet):
@@ -97,7 +98,7 @@ class _ThrowNet(_TaskNet):
             form=self.form,
             height_threshold=self.height_threshold,
         )
-        return _member_mean(reward, self.members)
+        return self._out(reward)
 
 
 class _StackNet(_TaskNet):
@@ -137,7 +138,7 @@ class _StackNet(_TaskNet):
             resting_position=self.resting_position,
             mask_shaping=self.mask_shaping,
         )
-        return _member_mean(reward, has_members)
+        return self._out(reward)
 
 
 class _FlipNet(_TaskNet):
@@ -166,7 +167,7 @@ class _FlipNet(_TaskNet):
             threshold=self.threshold,
             shaping=self.shaping,
         )
-        return _member_mean(reward, self.members)
+        return self._out(reward)
 
 
 class TaskReward(TensorDictModule):
@@ -187,10 +188,17 @@ class TaskReward(TensorDictModule):
     task: str = ""
 
     def __init__(
-        self, module: _TaskNet, *, in_keys: list, out_keys: list, members: bool = True
+        self,
+        module: _TaskNet,
+        *,
+        in_keys: list,
+        out_keys: list,
+        members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         super().__init__(module, in_keys=in_keys, out_keys=out_keys)
         module.members = bool(members)
+        module.member_mean = bool(member_mean)
 
     def reset_context(self, state: dict[Any, torch.Tensor]) -> None:
         """Capture per-rollout context from the initial expanded state (no-op here).
@@ -215,6 +223,9 @@ class PushReward(TaskReward):
         out_key: reward key.
         members: the inputs carry the ensemble dim E right after the batch
             dims (imagination, default); ``False`` scores real states.
+        member_mean: write the member mean ``[*B, 1]`` (CONTRACT, default);
+            ``False`` writes per-member rewards ``[*B, E, 1]`` (the model env
+            then reports their mean and keeps them as ``"reward_per_member"``).
 
     Examples:
         >>> import torch
@@ -236,6 +247,7 @@ class PushReward(TaskReward):
         goal_key=OBJECTS_GOAL,
         out_key="reward",
         members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         if form not in ("paper", "original"):
             raise ValueError(
@@ -246,6 +258,7 @@ class PushReward(TaskReward):
             in_keys=[objects_key, goal_key],
             out_keys=[out_key],
             members=members,
+            member_mean=member_mean,
         )
 
 
@@ -259,6 +272,9 @@ class PickAndPlaceReward(TaskReward):
         out_key: reward key.
         members: the inputs carry the ensemble dim E right after the batch
             dims (imagination, default); ``False`` scores real states.
+        member_mean: write the member mean ``[*B, 1]`` (CONTRACT, default);
+            ``False`` writes per-member rewards ``[*B, E, 1]`` (the model env
+            then reports their mean and keeps them as ``"reward_per_member"``).
 
     Examples:
         >>> import torch
@@ -279,12 +295,14 @@ class PickAndPlaceReward(TaskReward):
         goal_key=OBJECTS_GOAL,
         out_key="reward",
         members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         super().__init__(
             _PickAndPlaceNet(float(threshold)),
             in_keys=[objects_key, goal_key],
             out_keys=[out_key],
             members=members,
+            member_mean=member_mean,
         )
 
 
@@ -301,6 +319,9 @@ class ThrowReward(TaskReward):
         out_key: reward key.
         members: the inputs carry the ensemble dim E right after the batch
             dims (imagination, default); ``False`` scores real states.
+        member_mean: write the member mean ``[*B, 1]`` (CONTRACT, default);
+            ``False`` writes per-member rewards ``[*B, E, 1]`` (the model env
+            then reports their mean and keeps them as ``"reward_per_member"``).
 
     Examples:
         >>> import torch
@@ -324,6 +345,7 @@ class ThrowReward(TaskReward):
         goal_key=OBJECTS_GOAL,
         out_key="reward",
         members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         if form not in ("paper", "original"):
             raise ValueError(
@@ -333,7 +355,11 @@ class ThrowReward(TaskReward):
             float(threshold), float(dense_scale), form, float(height_threshold)
         )
         super().__init__(
-            net, in_keys=[objects_key, goal_key], out_keys=[out_key], members=members
+            net,
+            in_keys=[objects_key, goal_key],
+            out_keys=[out_key],
+            members=members,
+            member_mean=member_mean,
         )
 
 
@@ -360,6 +386,9 @@ class StackReward(TaskReward):
         out_key: reward key.
         members: the inputs carry the ensemble dim E right after the batch
             dims (imagination, default); ``False`` scores real states.
+        member_mean: write the member mean ``[*B, 1]`` (CONTRACT, default);
+            ``False`` writes per-member rewards ``[*B, E, 1]`` (the model env
+            then reports their mean and keeps them as ``"reward_per_member"``).
 
     Examples:
         >>> import torch
@@ -392,6 +421,7 @@ class StackReward(TaskReward):
         goal_key=OBJECTS_GOAL,
         out_key="reward",
         members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         net = _StackNet(
             float(threshold), float(shaping), resting_position, bool(mask_shaping)
@@ -401,6 +431,7 @@ class StackReward(TaskReward):
             in_keys=[agent_key, objects_key, goal_key],
             out_keys=[out_key],
             members=members,
+            member_mean=member_mean,
         )
 
     @property
@@ -448,6 +479,9 @@ class FlipReward(TaskReward):
         out_key: reward key.
         members: the inputs carry the ensemble dim E right after the batch
             dims (imagination, default); ``False`` scores real states.
+        member_mean: write the member mean ``[*B, 1]`` (CONTRACT, default);
+            ``False`` writes per-member rewards ``[*B, E, 1]`` (the model env
+            then reports their mean and keeps them as ``"reward_per_member"``).
 
     Examples:
         >>> import math, torch
@@ -473,6 +507,7 @@ class FlipReward(TaskReward):
         goal_key=OBJECTS_GOAL,
         out_key="reward",
         members: bool = True,
+        member_mean: bool = True,
     ) -> None:
         init = (
             None
@@ -489,6 +524,7 @@ class FlipReward(TaskReward):
             in_keys=[agent_key, objects_key, goal_key],
             out_keys=[out_key],
             members=members,
+            member_mean=member_mean,
         )
 
     def reset_context(self, state: dict[Any, torch.Tensor]) -> None:

@@ -1,0 +1,100 @@
+"""Cost of one CEE-US free-play iteration at the paper's settings, by part.
+
+An iteration collects 2000 real steps (one iCEM planning call through the GNN
+ensemble and one simulator step each) and then trains the ensemble for 25
+epochs on all data so far: iteration k (0-based) takes 400 (k + 1) gradient
+steps of batch 125 per member. This script times planning calls and env steps
+in the real control loop, and gradient steps on real transitions, and scales
+them to whole iterations. Nothing here is a speed claim against a baseline;
+the planner and world-model benchmarks do that.
+
+    python benchmarks/bench_iteration.py --env playground --threads 1
+    python benchmarks/bench_iteration.py --env construction --threads 2 --calls 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+from _common import set_threads
+from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.modules import WorldModelWrapper
+
+from ceeus_torchrl.envs import ConstructionEnv, ObjectCentricModelEnv, PlaygroundEnv
+from ceeus_torchrl.models import EnsembleTrainer, GNNEnsemble
+from ceeus_torchrl.planners import ICEMPlanner, icem_settings
+from ceeus_torchrl.rewards import EnsembleDisagreementReward
+
+STEPS_PER_ITERATION = 2000
+ITERATIONS = {"playground": 250, "construction": 300}
+
+
+def gradient_steps(iteration: int, epochs: int = 25, batch: int = 125) -> int:
+    """Gradient steps of free-play iteration ``iteration`` (0-based) on all data so far."""
+    return epochs * math.ceil(STEPS_PER_ITERATION * (iteration + 1) / batch)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", choices=sorted(ITERATIONS), default="playground")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--calls", type=int, default=20, help="planning calls to time")
+    args = parser.parse_args()
+    threads = set_threads(args.threads)
+
+    base = PlaygroundEnv(seed=0) if args.env == "playground" else ConstructionEnv(seed=0)
+    env = TransformedEnv(base, InitTracker())
+    model = GNNEnsemble.preset(args.env)
+    model_env = ObjectCentricModelEnv.from_env(
+        env, WorldModelWrapper(model, EnsembleDisagreementReward())
+    )
+    planner = ICEMPlanner(model_env, **icem_settings(f"{args.env}_free_play"), seed=0)
+
+    # Control loop: plan, then step the simulator, as the collector does.
+    td = env.reset()
+    plan_times, sim_times, transitions = [], [], []
+    for _ in range(args.calls + 2):
+        t0 = time.perf_counter()
+        td = planner(td)
+        t1 = time.perf_counter()
+        td = env.step(td)
+        t2 = time.perf_counter()
+        plan_times.append(t1 - t0)
+        sim_times.append(t2 - t1)
+        transitions.append(td.clone())
+        td = env.step_mdp(td)
+    plan = statistics.median(plan_times[2:])  # the first calls warm up
+    sim = statistics.median(sim_times[2:])
+
+    # Training: gradient steps on real transitions (repeated to a full batch).
+    data = torch.stack(transitions)
+    data = data[torch.arange(STEPS_PER_ITERATION) % len(data)]
+    trainer = EnsembleTrainer.preset(model, args.env, epochs=1)
+    trainer.fit(data)  # warm-up, allocates the optimiser state
+    t0 = time.perf_counter()
+    result = trainer.fit(data, update_normalizers=False)
+    step = (time.perf_counter() - t0) / result.num_steps
+
+    last = ITERATIONS[args.env] - 1
+    total_train = sum(gradient_steps(k) for k in range(last + 1)) * step
+    print(f"CEE-US free play, {args.env}, paper settings, torch threads = {threads}")
+    print(f"  planning call (P 128, H 30, 3 iterations, E 5): {plan * 1e3:8.1f} ms (median)")
+    print(f"  simulator step (env.step):                      {sim * 1e3:8.2f} ms (median)")
+    print(f"  gradient step (batch 125 x 5 members):          {step * 1e3:8.2f} ms")
+    print("  per iteration of 2000 steps:")
+    print(f"    planning    {STEPS_PER_ITERATION * plan / 60:8.1f} min")
+    print(f"    simulation  {STEPS_PER_ITERATION * sim / 60:8.2f} min")
+    for k in (0, last // 2, last):
+        print(f"    training, iteration {k:3d}: {gradient_steps(k) * step / 60:8.1f} min "
+              f"({gradient_steps(k)} gradient steps)")
+    total_plan = ITERATIONS[args.env] * STEPS_PER_ITERATION * (plan + sim)
+    print(f"  whole run ({last + 1} iterations): collection {total_plan / 3600:.1f} h, "
+          f"training {total_train / 3600:.1f} h")
+
+
+if __name__ == "__main__":
+    main()
