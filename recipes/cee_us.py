@@ -14,6 +14,12 @@ resumes where its last checkpoint left it.
 
 from __future__ import annotations
 
+# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
+# when it is imported (torchrl imports it).
+import utils
+
+# isort: split
+
 import time
 from pathlib import Path
 
@@ -24,8 +30,6 @@ from torchrl.collectors import Collector, RandomPolicy
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
-
-import utils
 
 
 def validate(cfg: DictConfig) -> None:
@@ -102,6 +106,7 @@ def main(cfg: DictConfig) -> None:
         total=cfg.env.iterations, initial=start_iteration, desc=f"CEE-US {cfg.env.name}"
     )
     iteration = start_iteration
+    planning.pop()  # drop the collector's set-up call of the policy
     t_collect = time.perf_counter()
     for data in collector:
         collect_time = time.perf_counter() - t_collect

@@ -384,7 +384,11 @@ def short_postfix(metrics: Mapping[str, float]) -> dict[str, str]:
 
 
 def record_video(env, policy, steps: int, path: Path, logger=None) -> None:
-    """Run ``policy`` for ``steps`` steps, render every frame, save a GIF (and log it)."""
+    """Run ``policy`` for ``steps`` steps, render every frame, save a GIF (and log it).
+
+    Rendering needs a GL backend: ``MUJOCO_GL=egl`` (the default picked at import
+    when libEGL exists) or ``osmesa``.
+    """
     frames = []
 
     def render(env_, td):
@@ -394,7 +398,11 @@ def record_video(env, policy, steps: int, path: Path, logger=None) -> None:
         policy.reset()
     env.rollout(steps, policy, callback=render, break_when_any_done=False)
     save_gif(frames, path)
-    if logger is not None:
+    # The GIF is the CSV logger's video; the others get the frames too (CSVLogger
+    # would need torchcodec to write its MP4).
+    from torchrl.record.loggers import CSVLogger
+
+    if logger is not None and not isinstance(logger, CSVLogger):
         video = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).unsqueeze(0)
         logger.log_video(path.stem, video)
 

@@ -11,6 +11,12 @@ JSON and Markdown into the output directory.
 
 from __future__ import annotations
 
+# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
+# when it is imported (torchrl imports it).
+import utils
+
+# isort: split
+
 import json
 import math
 from pathlib import Path
@@ -23,8 +29,6 @@ from tqdm import tqdm
 from ceeus_torchrl.metrics import TASK_SCORING, episode_score
 from ceeus_torchrl.models import load_world_model
 from ceeus_torchrl.rewards import task_reward
-
-import utils
 
 
 def validate(cfg: DictConfig) -> None:

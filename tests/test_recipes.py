@@ -14,6 +14,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 
 
@@ -38,7 +39,7 @@ def load_state(path: Path) -> dict:
 @pytest.fixture(scope="module")
 def playground_run(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("pg") / "run"
-    free_play(run_dir, "playground")
+    free_play(run_dir, "playground", f"video={str(HAS_GL).lower()}")
     return run_dir
 
 
@@ -57,6 +58,8 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
         assert [int(r.split(",")[0]) for r in rows] == [0, 1]
     assert (scalars / "train" / "loss.csv").is_file()
     assert (scalars / "heldout" / "loss.csv").is_file()
+    if HAS_GL:
+        assert (run / "free_play.gif").stat().st_size > 1000
     state = load_state(run / "resume" / "state.pt")
     assert state["iteration"] == 2
     assert len(state["history"]) == 2
