@@ -25,10 +25,10 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector, RandomPolicy
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
-from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 
@@ -43,17 +43,36 @@ def validate(cfg: DictConfig) -> None:
     utils.check(cfg.logger in ("csv", "tensorboard", "wandb"), "logger", cfg.logger,
                 "'csv', 'tensorboard' or 'wandb'")
     utils.check(cfg.policy in ("icem", "random"), "policy", cfg.policy, "'icem' or 'random'")
-    utils.check(isinstance(cfg.heldout_episodes, int) and cfg.heldout_episodes >= 0,
+    utils.check(cfg.wall_check in ("position", "original"), "wall_check", cfg.wall_check,
+                "'position' or 'original'")
+    utils.check(cfg.resume in ("auto", True, False), "resume", cfg.resume,
+                "auto, true or false")
+    utils.check(isinstance(cfg.video, bool), "video", cfg.video, "true or false")
+    utils.check(utils.is_int(cfg.heldout_episodes) and cfg.heldout_episodes >= 0,
                 "heldout_episodes", cfg.heldout_episodes, "an integer >= 0")
+    utils.check(utils.is_int(cfg.heldout_seed) and cfg.heldout_seed >= 0, "heldout_seed",
+                cfg.heldout_seed, "an integer >= 0")
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="cee_us")
 def main(cfg: DictConfig) -> None:
     validate(cfg)
-    run_dir = Path(cfg.output_dir).resolve()
+    # Hydra's job directory: output_dir, or output_dir/<job number> under --multirun.
+    run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     resume = utils.find_resume_state(run_dir)
-    if cfg.resume and resume is None:
+    resume_state = None
+    if resume is not None:
+        if cfg.resume is False:
+            raise utils.ConfigError(
+                f"config value resume=false is invalid: {run_dir} already holds a run; "
+                "resume it (resume=auto or true) or choose another output_dir"
+            )
+        resume_state = utils.read_resume_state(resume)
+        cfg = utils.resumed_config(cfg, resume_state["config"], HydraConfig.get().overrides.task)
+    elif cfg.resume is True:
         raise FileNotFoundError(f"resume=true but {run_dir} holds no checkpoint to resume from")
+    if cfg.video:
+        utils.require_rendering("video=true")
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
@@ -65,7 +84,8 @@ def main(cfg: DictConfig) -> None:
     model = utils.make_world_model(cfg.model, env).to(device)
     trainer = utils.make_trainer(cfg.model, model, seed=cfg.seed)
     reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
-    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed)
+    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed,
+                                 phase=f"{cfg.env.name}_free_play")
 
     steps_per_iteration = cfg.env.episodes_per_iteration * cfg.env.episode_length
     total_steps = cfg.env.iterations * steps_per_iteration
@@ -75,20 +95,19 @@ def main(cfg: DictConfig) -> None:
             total_steps, scratch_dir=run_dir / "buffer_storage", existsok=True
         )
     )
-    heldout = utils.random_episodes(
-        cfg.env, cfg.heldout_episodes, device=device, seed=cfg.seed + 10_000
+    heldout = utils.heldout_episodes(
+        cfg.env, cfg.heldout_episodes, device=device, seed=cfg.heldout_seed
     )
 
     start_iteration, history, logger_state, planner_state = 0, [], None, None
-    if resume is not None:
+    if resume_state is not None:
         start_iteration, history, logger_state, planner_state = utils.load_resume_state(
-            resume, model=model, trainer=trainer, env=env, buffer=buffer, env_name=cfg.env.name
+            resume, resume_state, model=model, trainer=trainer, env=env, buffer=buffer
         )
         utils.truncate_csv_logs(run_dir / "logs", start_iteration)
-    logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs",
-                        state_dict=logger_state)
+    logger = utils.make_logger(cfg, run_dir, logger_state)
     if start_iteration == 0:
-        logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
+        logger.log_hparams(utils.hparams(cfg))
 
     # policy=random is the baseline for the interaction metrics: same loop, no planning.
     policy = planner if cfg.policy == "icem" else RandomPolicy(env.full_action_spec)
@@ -118,7 +137,7 @@ def main(cfg: DictConfig) -> None:
         train_time = time.perf_counter() - t_train
 
         metrics = {
-            **utils.interaction_metrics(cfg.env.name, data),
+            **utils.interaction_metrics(env, data, wall_check=cfg.wall_check),
             **losses,
             "time/planning": plan_time,
             "time/simulation": collect_time - plan_time,
@@ -132,8 +151,8 @@ def main(cfg: DictConfig) -> None:
         last = iteration == cfg.env.iterations
         if last or iteration % cfg.checkpoint_every == 0:
             utils.save_checkpoint(
-                run_dir, iteration, history=history, model=model, trainer=trainer,
-                planner=planner, env=env, buffer=buffer, env_name=cfg.env.name, logger=logger,
+                run_dir, iteration, config=cfg, history=history, model=model, trainer=trainer,
+                planner=planner, env=env, buffer=buffer, logger=logger,
             )
         if last or iteration % cfg.plot_every == 0:
             utils.plot_interaction(history, cfg.env.name, run_dir / "interaction_metrics.png")

@@ -19,10 +19,14 @@ import matplotlib
 # imports the named backend at import time, so never name a missing one.
 os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "disable")
 matplotlib.use("Agg")
+import logging  # noqa: E402
+
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+_log = logging.getLogger(__name__)
 
 PLANNER_KEYS = (
     "planning_horizon",
@@ -38,6 +42,16 @@ PLANNER_KEYS = (
     "use_mean_actions",
     "cost_along_trajectory",
     "profile",
+    "execute",
+    "add_mean_sample",
+    "best_skip_first",
+    "shift_mean",
+    "shift_mode",
+    "elite_std_over_ensemble_copies",
+    "std_ddof",
+    "population_decay",
+    "noise_normalization",
+    "compile",
 )
 
 
@@ -51,11 +65,21 @@ def check(cond: bool, key: str, value, expected: str) -> None:
         raise ConfigError(f"config value {key}={value!r} is invalid: expected {expected}")
 
 
+def is_int(value) -> bool:
+    """An integer that is not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_number(value) -> bool:
+    """An int or float that is not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def positive_int(cfg: Mapping, key: str, prefix: str) -> None:
     """Check that ``cfg[key]`` is an integer >= 1."""
     value = cfg[key]
     check(
-        isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+        is_int(value) and value >= 1,
         f"{prefix}{key}",
         value,
         "an integer >= 1",
@@ -72,13 +96,15 @@ def validate_planner(cfg: Mapping) -> None:
         cfg["num_elites"],
         f"at most planner.num_samples ({cfg['num_samples']})",
     )
-    check(float(cfg["noise_beta"]) >= 0, "planner.noise_beta", cfg["noise_beta"], ">= 0")
-    check(float(cfg["init_std"]) > 0, "planner.init_std", cfg["init_std"], "> 0")
+    for key in ("noise_beta", "init_std", "momentum", "fraction_elites_reused"):
+        check(is_number(cfg[key]), f"planner.{key}", cfg[key], "a number")
+    check(cfg["noise_beta"] >= 0, "planner.noise_beta", cfg["noise_beta"], ">= 0")
+    check(cfg["init_std"] > 0, "planner.init_std", cfg["init_std"], "> 0")
     check(
-        0.0 <= float(cfg["momentum"]) < 1.0, "planner.momentum", cfg["momentum"], "in [0, 1)"
+        0.0 <= cfg["momentum"] < 1.0, "planner.momentum", cfg["momentum"], "in [0, 1)"
     )
     check(
-        0.0 <= float(cfg["fraction_elites_reused"]) <= 1.0,
+        0.0 <= cfg["fraction_elites_reused"] <= 1.0,
         "planner.fraction_elites_reused",
         cfg["fraction_elites_reused"],
         "in [0, 1]",
@@ -109,8 +135,14 @@ def validate_common(cfg: DictConfig) -> None:
     )
     if cfg.num_threads is not None:
         positive_int(cfg, "num_threads", "")
-    check(isinstance(cfg.seed, int), "seed", cfg.seed, "an integer")
+    check(is_int(cfg.seed) and cfg.seed >= 0, "seed", cfg.seed, "an integer >= 0")
     validate_planner(cfg.planner)
+
+
+def hparams(cfg: DictConfig) -> dict[str, object]:
+    """The config as flat scalar hparams (TensorBoard accepts no nesting, lists or None)."""
+    return {k: v if isinstance(v, (int, float, str, bool)) else str(v)
+            for k, v in flat_config(cfg).items()}
 
 
 def resolve_device(name: str) -> torch.device:
@@ -121,6 +153,27 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"config value device={name!r} is invalid: CUDA is not available")
     return device
+
+
+def require_rendering(what: str) -> None:
+    """Fail at start-up, not at the end of a run, when no GL backend is available."""
+    if os.environ.get("MUJOCO_GL") == "disable":
+        raise ConfigError(
+            f"{what} needs MuJoCo rendering, but no GL backend is available: install "
+            "Mesa's EGL (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri) or set MUJOCO_GL=osmesa"
+        )
+
+
+def make_logger(cfg: DictConfig, run_dir: Path, state_dict: dict | None = None):
+    """The TorchRL logger of ``cfg.logger``, writing under ``run_dir/logs``."""
+    from torchrl.record.loggers import get_logger
+
+    if cfg.logger == "wandb":  # the W&B run is named after the run directory
+        return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,
+                          state_dict=state_dict, wandb_kwargs={"project": cfg.wandb.project,
+                                                               "mode": cfg.wandb.mode})
+    return get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs",
+                      state_dict=state_dict)
 
 
 def seed_everything(seed: int) -> None:
@@ -194,15 +247,17 @@ def validate_model(cfg: Mapping) -> None:
     train = cfg["train"]
     for key in ("batch_size", "epochs"):
         positive_int(train, key, "model.train.")
-    check(float(train["lr"]) > 0, "model.train.lr", train["lr"], "> 0")
-    check(float(train["weight_decay"]) >= 0, "model.train.weight_decay",
-          train["weight_decay"], ">= 0")
-    check(float(train["adam_eps"]) > 0, "model.train.adam_eps", train["adam_eps"], "> 0")
+    for key in ("lr", "weight_decay", "adam_eps"):
+        check(is_number(train[key]), f"model.train.{key}", train[key], "a number")
+    check(train["lr"] > 0, "model.train.lr", train["lr"], "> 0")
+    check(train["weight_decay"] >= 0, "model.train.weight_decay", train["weight_decay"], ">= 0")
+    check(train["adam_eps"] > 0, "model.train.adam_eps", train["adam_eps"], "> 0")
 
 
 # ------------------------------------------------------------------ factories
 def make_env(cfg: Mapping, *, task: str, device: torch.device, seed: int,
-             num_objects: int | None = None, max_episode_steps: int | None = None):
+             num_objects: int | None = None, max_episode_steps: int | None = None,
+             **env_kwargs):
     """The real env of ``cfg.name`` for ``task``, with ``InitTracker`` for the planner."""
     from torchrl.envs import InitTracker, TransformedEnv
 
@@ -212,12 +267,33 @@ def make_env(cfg: Mapping, *, task: str, device: torch.device, seed: int,
     if cfg["name"] == "playground":
         objects = list(cfg["objects"])
         if num_objects is not None and num_objects != len(objects):
+            _log.warning("env.objects has %d objects but %d are asked for: using %s",
+                         len(objects), num_objects, playground_objects(num_objects))
             objects = playground_objects(num_objects)
-        base = PlaygroundEnv(objects, task, seed=seed, max_episode_steps=steps, device=device)
+        base = PlaygroundEnv(objects, task, seed=seed, max_episode_steps=steps, device=device,
+                             **env_kwargs)
     else:
         blocks = num_objects if num_objects is not None else cfg["num_blocks"]
-        base = ConstructionEnv(blocks, task, seed=seed, max_episode_steps=steps, device=device)
+        base = ConstructionEnv(blocks, task, seed=seed, max_episode_steps=steps, device=device,
+                               **env_kwargs)
     return TransformedEnv(base, InitTracker())
+
+
+def task_episode_length(task: Mapping, num_objects: int) -> int:
+    """The task's episode length; push's ``null`` means the original's 500, or 700 above 5 objects."""
+    if task["episode_length"] is not None:
+        return task["episode_length"]
+    return 700 if num_objects > 5 else 500
+
+
+def task_env_forms(task: Mapping) -> dict[str, str]:
+    """The env's reward (and, for push, success) form of the task config."""
+    forms = {"reward_form": task["reward_form"]}
+    if "success_form" in task:
+        check(task["success_form"] in ("paper", "original"), "task.success_form",
+              task["success_form"], "'paper' or 'original'")
+        forms["success_form"] = task["success_form"]
+    return forms
 
 
 def playground_objects(n: int) -> list[str]:
@@ -258,24 +334,38 @@ def make_world_model(cfg: Mapping, env):
     return MLPEnsemble(**dims, num_objects=num_objects, **common)
 
 
-def make_planner(cfg: Mapping, env, model, reward, *, seed: int, **kwargs):
-    """iCEM over the model env built from ``env``'s specs and ``WorldModelWrapper(model, reward)``."""
+def make_planner(cfg: Mapping, env, model, reward, *, phase: str, seed: int, **kwargs):
+    """iCEM over the model env built from ``env``'s specs and ``WorldModelWrapper(model, reward)``.
+
+    ``phase`` names the setting of :func:`icem_settings` (``"push"``,
+    ``"construction_free_play"``, ...). With ``planner.profile=original`` the
+    original code's values for that phase (``method.md`` D4, D5) replace the
+    paper's values of the config.
+    """
     from torchrl.modules import WorldModelWrapper
 
     from ceeus_torchrl.envs import ObjectCentricModelEnv
-    from ceeus_torchrl.planners import ICEMPlanner
+    from ceeus_torchrl.planners import ICEMPlanner, icem_settings
 
+    settings = planner_kwargs(cfg)
+    if settings["profile"] == "original":
+        paper, original = icem_settings(phase), icem_settings(phase, "original")
+        settings.update({k: v for k, v in original.items() if paper.get(k) != v})
     model_env = ObjectCentricModelEnv.from_env(env, WorldModelWrapper(model, reward))
-    return ICEMPlanner(model_env, **planner_kwargs(cfg), seed=seed, **kwargs)
+    return ICEMPlanner(model_env, **settings, seed=seed, **kwargs)
 
 
-def task_reward_context(task: str, env) -> dict:
-    """Task-reward arguments that come from the real env's set-up."""
-    if task == "flip":
+def task_reward_context(task: Mapping, env) -> dict:
+    """Task-reward arguments from the task config and the real env's set-up."""
+    name = task["name"]
+    if name == "flip":
         return {"initial_gripper_pos": torch.as_tensor(env.base_env.initial_gripper_pos,
                                                        dtype=torch.float32)}
-    if task == "throw":
-        return {"height_threshold": float(env.base_env.height_offset)}
+    if name == "throw":
+        return {"height_threshold": float(env.base_env.height_offset),
+                "form": task["reward_form"]}
+    if name == "push":
+        return {"form": task["reward_form"]}
     return {}
 
 
@@ -340,19 +430,30 @@ class ForwardTimer:
 
 
 # ------------------------------------------------------------------ free play
-def random_episodes(cfg: Mapping, episodes: int, *, device: torch.device, seed: int):
-    """Transitions of ``episodes`` uniformly random episodes (a held-out model test set)."""
+def heldout_episodes(cfg: Mapping, episodes: int, *, device: torch.device, seed: int):
+    """A fixed held-out set for the model's test loss, collected once per run.
+
+    PLAYGROUND: the original's directed random policy that pushes objects
+    (``environments.md`` §1.7). CONSTRUCTION: uniform random actions (the
+    original ships no generator for its construction test set).
+    """
     if episodes == 0:
         return None
-    env = make_env(cfg, task="free_play", device=device, seed=seed)
+    if cfg["name"] == "playground":
+        from ceeus_torchrl.metrics import directed_random_episodes
+
+        return directed_random_episodes(
+            episodes, seed, objects=list(cfg["objects"]), max_episode_steps=cfg["episode_length"]
+        )
+    env = make_env(cfg, task="free_play", device=torch.device("cpu"), seed=seed)
     generator = torch.Generator().manual_seed(seed)
     low, high = env.action_spec.space.low, env.action_spec.space.high
 
     def policy(td):
         a = torch.rand(env.action_spec.shape, generator=generator)
-        return td.set("action", (low + (high - low) * a.to(low.device)))
+        return td.set("action", low + (high - low) * a)
 
-    data = torch.cat(
+    data = torch.stack(
         [env.rollout(cfg["episode_length"], policy, break_when_any_done=False)
          for _ in range(episodes)]
     )
@@ -360,15 +461,19 @@ def random_episodes(cfg: Mapping, episodes: int, *, device: torch.device, seed: 
     return data
 
 
-def interaction_metrics(env_name: str, data) -> dict[str, float]:
+def interaction_metrics(env, data, *, wall_check: str) -> dict[str, float]:
     """The env's free-play interaction metrics, prefixed with ``interaction/``."""
+    from ceeus_torchrl.envs import PlaygroundEnv
     from ceeus_torchrl.metrics import (
         construction_interaction_metrics,
         playground_interaction_metrics,
     )
 
-    fn = playground_interaction_metrics if env_name == "playground" else construction_interaction_metrics
-    return {f"interaction/{k}": v for k, v in fn(data).items()}
+    if isinstance(env.base_env, PlaygroundEnv):
+        metrics = playground_interaction_metrics(data, wall_check=wall_check)
+    else:
+        metrics = construction_interaction_metrics(data, height_offset=env.base_env.height_offset)
+    return {f"interaction/{k}": v for k, v in metrics.items()}
 
 
 def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
@@ -441,13 +546,15 @@ def _set_rng_state(state: Mapping, env) -> None:
     env.base_env.set_rng_state(state["env"])
 
 
-def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, planner,
-                    env, buffer, env_name: str, logger=None) -> None:
+def save_checkpoint(run_dir: Path, iteration: int, *, config: DictConfig, history, model,
+                    trainer, planner, env, buffer, logger=None) -> None:
     """Write the world-model checkpoint and the full resume state, both atomically.
 
     ``checkpoints/model_iter_XXXX.pt`` (kept for every checkpoint, for zero-shot
     evaluation of intermediate models) and ``checkpoints/model_latest.pt`` hold
-    the model with its normalisers. ``resume/`` holds everything an exact resume
+    the model with its normalisers (``model_iter_0250.pt`` is the model after
+    250 iterations, the original's ``checkpoints_249``). ``resume/`` holds
+    the resolved config and everything an exact resume
     needs: optimiser, planner state, all RNG states, the iteration counter, the
     metric history and the replay buffer. It is written to ``resume.tmp/`` and
     swapped in by renames, so a crash at any point leaves a complete previous
@@ -457,6 +564,7 @@ def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, p
 
     ckpt_dir = run_dir / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
+    env_name = config.env.name
     extra = {"env": env_name, "iteration": iteration}
     save_world_model(ckpt_dir / f"model_iter_{iteration:04d}.pt", model, extra=extra)
     shutil.copyfile(ckpt_dir / f"model_iter_{iteration:04d}.pt", ckpt_dir / ".model_latest.tmp")
@@ -469,6 +577,7 @@ def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, p
     state = {
         "format": "ceeus_torchrl/free_play_resume/1",
         "env": env_name,
+        "config": OmegaConf.to_container(config, resolve=True),
         "iteration": iteration,
         "history": history,
         "model": model.state_dict(),
@@ -487,6 +596,57 @@ def save_checkpoint(run_dir: Path, iteration: int, *, history, model, trainer, p
         shutil.rmtree(old)
 
 
+RESUMABLE_KEYS = (
+    "resume", "device", "num_threads", "logger", "wandb", "video", "video_steps",
+    "plot_every", "checkpoint_every", "output_dir",
+)
+"""Top-level keys a resumed run may change; every other setting is the run's own."""
+
+
+def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        out.update(_flatten(value, f"{name}.") if isinstance(value, Mapping) else {name: value})
+    return out
+
+
+def flat_config(cfg) -> dict[str, object]:
+    """The resolved config as ``{"a.b.c": value}`` (lists and ``None`` kept)."""
+    tree = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    return _flatten(tree)
+
+
+def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) -> DictConfig:
+    """The saved config of a run, with this command line's resumable keys applied.
+
+    A resumed run keeps its own settings, so they need not be typed again. A
+    command-line override that would change any other setting of the run
+    (``RESUMABLE_KEYS`` aside) raises :class:`ConfigError` listing the keys.
+    """
+    current, old = flat_config(cfg), flat_config(dict(saved))
+    roots = {o.lstrip("+~").split("=")[0] for o in overrides}
+    # A group override (env=..., model=...) names its option; compare that.
+    roots = {f"{r}.name" if r in ("env", "model") else r for r in roots}
+    conflicts = [
+        f"{key}: the run has {old.get(key)!r}, the command line gives {current.get(key)!r}"
+        for key in sorted(current.keys() | old.keys())
+        if key.split(".")[0] not in RESUMABLE_KEYS
+        and current.get(key) != old.get(key)
+        and any(key == r or key.startswith(f"{r}.") for r in roots)
+    ]
+    if conflicts:
+        raise ConfigError(
+            "cannot resume the run in output_dir with different settings (start a new "
+            "output_dir instead):\n  " + "\n  ".join(conflicts)
+        )
+    merged = OmegaConf.create(dict(saved))
+    for key in RESUMABLE_KEYS:
+        if key in cfg:
+            merged[key] = cfg[key]
+    return merged
+
+
 def find_resume_state(run_dir: Path) -> Path | None:
     """The complete resume folder of a run, if any (``resume/``, else ``resume.old/``)."""
     for name in (RESUME_DIR, f"{RESUME_DIR}.old"):
@@ -496,9 +656,20 @@ def find_resume_state(run_dir: Path) -> Path | None:
     return None
 
 
-def load_resume_state(folder: Path, *, model, trainer, env, buffer,
-                      env_name: str) -> tuple[int, list[dict], dict | None, dict]:
-    """Restore a run from ``folder`` (all but the planner, see below).
+def read_resume_state(folder: Path) -> dict:
+    """Load and check ``folder/state.pt``; a clear error when it is corrupt."""
+    try:
+        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise RuntimeError(f"the resume checkpoint {folder / 'state.pt'} is corrupt: {err}") from err
+    if not isinstance(state, dict) or state.get("format") != "ceeus_torchrl/free_play_resume/1":
+        raise RuntimeError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
+    return state
+
+
+def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env,
+                      buffer) -> tuple[int, list[dict], dict | None, dict]:
+    """Restore a run from its resume ``state`` (all but the planner, see below).
 
     Returns:
         The next iteration, the metric history, the logger state and the
@@ -506,16 +677,6 @@ def load_resume_state(folder: Path, *, model, trainer, env, buffer,
         after building the collector: the collector runs the policy once when
         it is built, which would advance the restored generators.
     """
-    try:
-        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise RuntimeError(f"the resume checkpoint {folder / 'state.pt'} is corrupt: {err}") from err
-    if not isinstance(state, dict) or state.get("format") != "ceeus_torchrl/free_play_resume/1":
-        raise RuntimeError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
-    if state["env"] != env_name:
-        raise RuntimeError(
-            f"{folder} was written by a {state['env']!r} run; this run is {env_name!r}"
-        )
     model.load_state_dict(state["model"])
     trainer.load_state_dict(state["trainer"])
     _set_rng_state(state["rng"], env)

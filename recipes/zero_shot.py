@@ -23,6 +23,7 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -36,8 +37,15 @@ def validate(cfg: DictConfig) -> None:
     utils.validate_env(cfg.env)
     utils.check(cfg.task.env == cfg.env.name, "task", cfg.task.name,
                 f"a {cfg.env.name} task (task={cfg.task.name} runs in env={cfg.task.env})")
+    utils.check(not OmegaConf.is_missing(cfg, "checkpoint"), "checkpoint", "???",
+                "a free-play run directory or a checkpoint file: checkpoint=RUN_DIR")
     utils.positive_int(cfg, "episodes", "")
-    utils.positive_int(cfg.task, "episode_length", "task.")
+    utils.positive_int(cfg, "video_steps", "")
+    if cfg.task.episode_length is not None:
+        utils.positive_int(cfg.task, "episode_length", "task.")
+    utils.check(cfg.task.reward_form in ("paper", "original"), "task.reward_form",
+                cfg.task.reward_form, "'paper' or 'original'")
+    utils.check(isinstance(cfg.video, bool), "video", cfg.video, "true or false")
     if cfg.num_objects is not None:
         utils.check(isinstance(cfg.num_objects, int) and 1 <= cfg.num_objects <= 8,
                     "num_objects", cfg.num_objects, "an integer in 1..8")
@@ -56,7 +64,9 @@ def checkpoint_file(path: str) -> Path:
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
 def main(cfg: DictConfig) -> None:
     validate(cfg)
-    out_dir = Path(cfg.output_dir).resolve()
+    if cfg.video:
+        utils.require_rendering("video=true")
+    out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
@@ -84,23 +94,27 @@ def main(cfg: DictConfig) -> None:
         )
     model.eval()
 
+    steps = utils.task_episode_length(cfg.task, num_objects)
     env = utils.make_env(cfg.env, task=cfg.task.name, device=device, seed=cfg.seed,
-                         num_objects=num_objects, max_episode_steps=cfg.task.episode_length)
+                         num_objects=num_objects, max_episode_steps=steps,
+                         **utils.task_env_forms(cfg.task))
     # Paper §B: each member's trajectory cost is reduced over time first, then the
     # costs are averaged over members (matters for cost_along_trajectory=best).
     reward = task_reward(cfg.task.name, member_mean=False,
-                         **utils.task_reward_context(cfg.task.name, env)).to(device)
+                         **utils.task_reward_context(cfg.task, env)).to(device)
     planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed,
-                                 ensemble_reduction="trajectory")
+                                 phase=cfg.task.name, ensemble_reduction="trajectory")
 
     scoring = TASK_SCORING[cfg.task.name]
     scores, frames = [], []
+    def record(env_, td) -> None:  # the first video_steps frames of episode 0
+        if len(frames) < cfg.video_steps:
+            frames.append(env_.base_env.render())
+
     for episode in tqdm(range(cfg.episodes), desc=f"zero-shot {cfg.task.name}"):
-        record = cfg.video and episode == 0
-        callback = (lambda e, td: frames.append(e.base_env.render())) if record else None
         planner.reset()
-        rollout = env.rollout(cfg.task.episode_length, planner, callback=callback,
-                              break_when_any_done=False)
+        rollout = env.rollout(steps, planner, break_when_any_done=False,
+                              callback=record if cfg.video and episode == 0 else None)
         scores.append(episode_score(rollout["next", "success"].cpu(), scoring).item())
     if frames:
         utils.save_gif(frames, out_dir / f"{cfg.task.name}.gif")
@@ -113,6 +127,7 @@ def main(cfg: DictConfig) -> None:
     )
     result = {
         "env": cfg.env.name, "task": cfg.task.name, "num_objects": num_objects,
+        "episode_length": steps, "reward_form": cfg.task.reward_form,
         "model": model.config["class"], "checkpoint": str(path),
         "checkpoint_iteration": extra.get("iteration"), "episodes": len(scores),
         "scoring": scoring, "success_mean": mean, "success_stderr": stderr,

@@ -106,3 +106,41 @@ def test_episode_scores():
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+def test_directed_random_policy_moves_objects_more_than_random_actions():
+    from ceeus_torchrl.envs import PlaygroundEnv
+    from ceeus_torchrl.metrics import directed_random_episodes
+
+    directed = directed_random_episodes(2, seed=10)
+    env = PlaygroundEnv(seed=10)
+    torch.manual_seed(0)
+    random = torch.stack([env.rollout(200, break_when_any_done=False) for _ in range(2)])
+    moved = {"directed": _any_object_moved(directed), "random": _any_object_moved(random)}
+    assert moved["directed"] > 2 * moved["random"]
+    assert moved["directed"] > 0.05
+
+
+def _any_object_moved(data) -> float:
+    """Fraction of steps on which some object moved (the interaction threshold)."""
+    delta = (data["next", "objects", "observation"] - data["objects", "observation"])[..., :3]
+    return (delta.abs() > 1e-3).any(-1).any(-1).float().mean().item()
+
+
+def test_multistep_error_of_a_no_change_model_equals_the_baseline():
+    from ceeus_torchrl.metrics import (
+        directed_random_episodes,
+        multistep_prediction_error,
+    )
+    from ceeus_torchrl.models import GNNEnsemble
+
+    data = directed_random_episodes(1, seed=3, max_episode_steps=20)
+    model = GNNEnsemble(agent_dim=4, object_dim=6, action_dim=2, static_dim=3, hidden=8)
+    with torch.no_grad():
+        for p in model.module.parameters():
+            p.zero_()  # zero deltas: the model predicts "no change"
+    errors = multistep_prediction_error(model, data, horizon=10)
+    assert errors["windows"] == 2
+    for key in ("state MSE", "obj pos", "agent pos"):
+        assert errors[key] == pytest.approx(errors[f"no-change {key}"], rel=1e-5)
+    assert errors["no-change agent pos"] > 0

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
 HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
@@ -66,6 +67,34 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
 
 
 @pytest.mark.slow
+def test_resume_keeps_the_runs_settings(playground_run: Path):
+    # No need to retype the run's overrides: the finished run is simply complete.
+    run_recipe("cee_us.py", f"output_dir={playground_run}")
+    assert load_state(playground_run / "resume" / "state.pt")["iteration"] == 2
+    # Changing a setting of the run is refused, naming it.
+    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "seed=3",
+                      "planner.num_samples=8", check=False)
+    assert proc.returncode != 0
+    assert "seed" in proc.stderr and "planner.num_samples" in proc.stderr
+    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "resume=false", check=False)
+    assert proc.returncode != 0 and "already holds a run" in proc.stderr
+
+
+@pytest.mark.slow
+def test_tensorboard_logger_and_multirun(tmp_path: Path):
+    pytest.importorskip("tensorboard")
+    sweep = tmp_path / "sweep"
+    run_recipe("cee_us.py", "--multirun", "env=playground", "budget=smoke", "env.iterations=1",
+               "heldout_episodes=0", "logger=tensorboard", "seed=0,1", f"output_dir={sweep}")
+    for job in ("0", "1"):
+        assert (sweep / job / "config.yaml").is_file()
+        assert list((sweep / job / "logs").rglob("events.out.tfevents.*"))
+    seeds = {(sweep / job / "config.yaml").read_text().split("seed: ")[1].split()[0]
+             for job in ("0", "1")}
+    assert seeds == {"0", "1"}
+
+
+@pytest.mark.slow
 def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
     out = tmp_path / "zs"
     proc = run_recipe("zero_shot.py", "env=playground", "task=push",
@@ -75,6 +104,7 @@ def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
                       "num_objects=6", f"output_dir={out}")
     result = json.loads((out / "results.json").read_text())
     assert result["task"] == "push" and result["num_objects"] == 6
+    assert result["episode_length"] == 4
     assert result["episodes"] == 2 and len(result["scores"]) == 2
     assert 0.0 <= result["success_mean"] <= 1.0
     assert "| playground | push | 6 |" in (out / "results.md").read_text()
@@ -128,7 +158,11 @@ def test_killed_run_resumes_exactly(tmp_path: Path):
     assert a["iteration"] == b["iteration"] == 3
     assert [h["buffer_size"] for h in a["history"]] == [h["buffer_size"] for h in b["history"]]
     for key, value in a["model"].items():
-        torch.testing.assert_close(b["model"][key], value, msg=f"model entry {key} differs")
+        assert torch.equal(b["model"][key], value), f"model entry {key} differs"
+    buffers = [TensorDict.load_memmap(run / "resume" / "buffer" / "storage")
+               for run in (full, killed)]
+    for key in (("agent", "observation"), ("objects", "observation"), "action"):
+        assert torch.equal(buffers[0][key], buffers[1][key]), key
     # the CSV logs hold each iteration once
     rows = (killed / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2]
@@ -152,6 +186,12 @@ def test_bad_config_values_fail_at_start_up(tmp_path: Path):
 def test_unknown_env_group_option_is_refused(tmp_path: Path):
     proc = run_recipe("cee_us.py", "env=playgrond", f"output_dir={tmp_path}", check=False)
     assert proc.returncode != 0 and "playground" in proc.stderr
+
+
+def test_zero_shot_without_checkpoint_names_it(tmp_path: Path):
+    proc = run_recipe("zero_shot.py", "env=playground", "task=push",
+                      f"output_dir={tmp_path}", check=False)
+    assert proc.returncode != 0 and "checkpoint=RUN_DIR" in proc.stderr
 
 
 def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):

@@ -1,16 +1,24 @@
-"""Free-play interaction metrics and zero-shot episode scores."""
+"""Interaction metrics, zero-shot episode scores, model evaluation data and errors."""
 
 from __future__ import annotations
 
+from ceeus_torchrl.metrics.eval_data import (
+    DirectedRandomPolicy,
+    directed_random_episodes,
+)
 from ceeus_torchrl.metrics.interaction import (
     construction_interaction_metrics,
     playground_interaction_metrics,
 )
+from ceeus_torchrl.metrics.prediction_error import multistep_prediction_error
 from ceeus_torchrl.metrics.success import TASK_SCORING, episode_score
 
 __all__ = [
     "TASK_SCORING",
+    "DirectedRandomPolicy",
     "construction_interaction_metrics",
+    "directed_random_episodes",
     "episode_score",
+    "multistep_prediction_error",
     "playground_interaction_metrics",
 ]

@@ -13,11 +13,25 @@ num_threads: null
 num_objects: null        # null: the paper's count for the task (blocks in CONSTRUCTION, objects in PLAYGROUND)
 video: false
 video_steps: 200
+planner:                # the options beyond Tables S3/S4 (the env / task groups set those)
+  execute: null                   # null: from use_mean_actions; mean | best
+  add_mean_sample: null           # null: per profile (method.md D1)
+  best_skip_first: null           # null: per profile (D3)
+  shift_mean: true                # D6
+  shift_mode: overwrite           # overwrite | append (D7)
+  elite_std_over_ensemble_copies: null  # D8
+  std_ddof: 1
+  population_decay: 1.0           # D22 (official iCEM decays the population)
+  noise_normalization: original   # original | unit
+  compile: null                   # null: torch.compile the imagined rollout on CUDA only
 output_dir: runs/zero_shot/${task.name}_${now:%Y%m%d-%H%M%S}
 
 hydra:
   run:
     dir: ${output_dir}
+  sweep:
+    dir: ${output_dir}
+    subdir: ${hydra.job.num}
   output_subdir: .hydra
   job:
     chdir: false

@@ -6,6 +6,7 @@ task:
   num_objects: 4
   episode_length: 600
   seed: 0          # the original leaves it unset
+  reward_form: paper  # paper | original (the original code's cost form, method.md §14)
 planner:
   planning_horizon: 30
   num_samples: 128

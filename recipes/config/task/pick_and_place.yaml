@@ -6,6 +6,7 @@ task:
   num_objects: 5
   episode_length: 400
   seed: 61743
+  reward_form: paper  # paper | original (the original code's cost form, method.md §14)
 planner:
   planning_horizon: 30
   num_samples: 128

@@ -4,8 +4,10 @@ task:
   name: push
   env: playground
   num_objects: 4
-  episode_length: 500
+  episode_length: null  # null: 500 steps, 700 with more than 5 objects (the original push4 / push6)
   seed: 2775251499
+  reward_form: paper  # paper | original (the original code's cost form, method.md §14)
+  success_form: paper  # paper: L2 < 0.35 | original: the 0.35 box (0.40 above 5 objects) of the published rates
 planner:
   planning_horizon: 40
   num_samples: 128
