@@ -111,7 +111,7 @@ def main(cfg: DictConfig) -> None:
 
     # policy=random is the baseline for the interaction metrics: same loop, no planning.
     policy = planner if cfg.policy == "icem" else RandomPolicy(env.full_action_spec)
-    planning = utils.ForwardTimer(planner)  # time inside the planner, through forward hooks
+    planning = utils.PlannerMonitor(planner)  # planning time and costs, through forward hooks
     collector = Collector(
         env,
         policy,
@@ -129,7 +129,7 @@ def main(cfg: DictConfig) -> None:
     t_collect = time.perf_counter()
     for data in collector:
         collect_time = time.perf_counter() - t_collect
-        plan_time = planning.pop()
+        planner_stats = planning.pop()
         buffer.extend(data.exclude("collector").reshape(-1).cpu())
 
         t_train = time.perf_counter()
@@ -139,8 +139,8 @@ def main(cfg: DictConfig) -> None:
         metrics = {
             **utils.interaction_metrics(env, data, wall_check=cfg.wall_check),
             **losses,
-            "time/planning": plan_time,
-            "time/simulation": collect_time - plan_time,
+            **planner_stats,
+            "time/simulation": collect_time - planner_stats["time/planning"],
             "time/training": train_time,
             "buffer_size": len(buffer),
         }

@@ -408,25 +408,37 @@ def train_metrics(result) -> dict[str, float]:
     return out
 
 
-class ForwardTimer:
-    """Accumulates the wall time a module spends in ``forward`` (through hooks)."""
+class PlannerMonitor:
+    """Time spent inside the planner and its best costs, gathered through forward hooks.
 
-    def __init__(self, module: torch.nn.Module) -> None:
-        self.total = 0.0
-        self._start = 0.0
-        module.register_forward_pre_hook(self._pre)
-        module.register_forward_hook(self._post)
+    ``best_trajectory_cost`` is the lowest cost of the last CEM iteration of each
+    call (the original logs it every step), averaged over the calls since the
+    last :meth:`pop`.
+    """
+
+    def __init__(self, planner: torch.nn.Module) -> None:
+        self.planner = planner
+        self._start, self._time, self._costs, self._nan = 0.0, 0.0, [], 0
+        planner.register_forward_pre_hook(self._pre)
+        planner.register_forward_hook(self._post)
 
     def _pre(self, module, args) -> None:
         self._start = time.perf_counter()
 
     def _post(self, module, args, output) -> None:
-        self.total += time.perf_counter() - self._start
+        self._time += time.perf_counter() - self._start
+        best = self.planner.last_plan.get("best_costs")
+        if best is not None:
+            self._costs.append(best[-1].mean().item())
+        self._nan += self.planner.last_nan_cost_count
 
-    def pop(self) -> float:
-        """Time accumulated since the last call."""
-        total, self.total = self.total, 0.0
-        return total
+    def pop(self) -> dict[str, float]:
+        """The statistics since the last call, as logger metrics."""
+        out = {"time/planning": self._time, "planner/nan_costs": float(self._nan)}
+        if self._costs:
+            out["planner/best_trajectory_cost"] = sum(self._costs) / len(self._costs)
+        self._time, self._costs, self._nan = 0.0, [], 0
+        return out
 
 
 # ------------------------------------------------------------------ free play
