@@ -5,8 +5,12 @@ Compares, in one run and on the same weights:
 * ``edge-list``: the original cee-us formulation (node features gathered per
   edge with an edge index, ``scatter_add_`` for sums and counts, manual
   LayerNorm);
-* ``dense factored``: :class:`ceeus_torchrl.models.GNNEnsemble`, eager;
+* ``dense factored``: :class:`ceeus_torchrl.models.GNNEnsemble`, eager
+  (no autograd: the per-member inference kernels);
 * ``dense factored + compile``: the same under ``torch.compile``;
+
+both inside ``GNNEnsembleNet.prepared()`` (folded weights computed once, as
+the planner does);
 
 and prints graphs per second, the ratios and the model FLOP rate against the
 measured fp32 matmul peak. Default shape: E = 5 members x 128 samples, 4
@@ -172,7 +176,9 @@ def main(argv: list[str] | None = None) -> None:
         compile_s = time.perf_counter() - t0
         variants["dense factored + compile"] = lambda: compiled(agent, objects, action)
 
-    with torch.no_grad():
+    # As in the planner, the dense model runs inside ``prepared()``: its folded
+    # inference weights are computed once, not at every step.
+    with torch.no_grad(), model.module.prepared():
         ref = variants["dense factored"]()
         for name, fn in variants.items():
             out = fn()

@@ -564,3 +564,75 @@ def test_compiled_gnn_matches_eager():
             strict=True,
         ):
             torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+@pytest.mark.parametrize("rounds", [1, 2])
+@pytest.mark.parametrize("prepared", [False, True])
+def test_inference_kernels_equal_per_edge_reference(n, rounds, prepared):
+    """The no-grad per-member kernels (and the prepared weights) keep the maths."""
+    torch.manual_seed(0)
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=16, message_passing_rounds=rounds)
+    _randomise(model)
+    net = model.module
+    agent, objects, static, action = _state(3, n, model)
+    with torch.no_grad():
+        ref = _reference_gnn(net, agent, objects, static, action)
+        if prepared:
+            with net.prepared():
+                got = net(agent, objects, static, action)
+                again = net(agent, objects, static, action)
+            for a, b in zip(got, again, strict=True):
+                assert torch.equal(a, b)
+        else:
+            got = net(agent, objects, static, action)
+    for a, b in zip(got, ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_prepared_weights_follow_in_place_updates():
+    torch.manual_seed(0)
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=16)
+    _randomise(model)
+    net = model.module
+    agent, objects, static, action = _state(3, 4, model)
+    with torch.no_grad():
+        before = net(agent, objects, static, action)
+        with net.prepared():
+            with net.prepared():  # nesting reuses the same weights
+                torch.testing.assert_close(net(agent, objects, static, action), before)
+                cached = net._prepared_weights
+            assert cached is not None and net._prepared_weights is cached
+            # An in-place update (optimiser step, load_state_dict) invalidates them.
+            net.edge_mlps[0].last.weight.mul_(1.5)
+            net.node_mlps[0].first.bias.add_(0.1)
+            inside = net(agent, objects, static, action)
+            assert net._prepared_weights is not cached
+        assert net._prepared_weights is None
+        after = net(agent, objects, static, action)
+    for a, b in zip(inside, after, strict=True):
+        torch.testing.assert_close(a, b)
+    assert not torch.allclose(inside[1], before[1])
+    # With autograd the prepared weights are never used.
+    with net.prepared():
+        grad_out = net(agent, objects, static, action)
+    assert grad_out[0].requires_grad
+    for a, b in zip(grad_out, after, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.slow
+def test_compiled_gnn_with_prepared_weights_matches_eager():
+    torch.manual_seed(0)
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=8, message_passing_rounds=2)
+    _randomise(model)
+    agent, objects, static, action = _state(2, 3, model)
+    net = model.module
+    compiled = torch.compile(net, dynamic=False)
+    with torch.no_grad():
+        ref = net(agent, objects, static, action)
+        for _ in range(2):  # a fresh set of prepared weights per block
+            with net.prepared():
+                got = compiled(agent, objects, static, action)
+            for a, b in zip(got, ref, strict=True):
+                torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)

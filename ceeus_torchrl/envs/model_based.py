@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -243,6 +244,25 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
                 fn(dict(state))
                 return
 
+    @contextmanager
+    def prepared(self) -> Iterator[ObjectCentricModelEnv]:
+        """Let the models precompute their inference weights for a block of calls.
+
+        Enters the ``prepared()`` context of the transition and reward
+        modules that have one (e.g. :meth:`GNNEnsembleNet.prepared`, which
+        folds the GNN's weights once instead of at every model step). The
+        planner enters it once per planning call; :meth:`imagine` enters it
+        too (nesting is free). Results are unchanged.
+        """
+        with ExitStack() as stack:
+            for op in (self.transition_model, self.reward_model):
+                for obj in (op, getattr(op, "module", None)):
+                    fn = getattr(obj, "prepared", None)
+                    if callable(fn):
+                        stack.enter_context(fn())
+                        break
+            yield self
+
     @staticmethod
     def _first(out) -> torch.Tensor:
         return out[0] if isinstance(out, (tuple, list)) else out
@@ -272,6 +292,14 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
                 f"actions must be [*B, H, A], got shape {tuple(actions.shape)}"
             )
         self._reset_reward_context(tensors)
+        if torch.compiler.is_compiling():
+            return self._imagine_loop(tensors, actions)
+        with self.prepared():
+            return self._imagine_loop(tensors, actions)
+
+    def _imagine_loop(
+        self, tensors: dict[NestedKey, torch.Tensor], actions: torch.Tensor
+    ) -> torch.Tensor:
         transition = self.transition_model.module
         reward = self.reward_model.module
         tr_in, tr_out, rw_in = self._tr_in, self._tr_out, self._rw_in

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -10,7 +12,7 @@ from torch import nn
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
 from ceeus_torchrl.models._base import EnsembleDynamicsNet, transition_in_keys
-from ceeus_torchrl.models.layers import EnsembleMLP
+from ceeus_torchrl.models.layers import EnsembleMLP, add_bias_bmm
 
 __all__ = ["ENV_DIMS", "GNNEnsemble", "GNNEnsembleNet", "off_diagonal"]
 
@@ -134,6 +136,112 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         self.global_mlp = EnsembleMLP(
             self.context_dim + hidden, hidden, agent_dim, **kw
         )
+        # Inference weights cached by :meth:`prepared` (with the parameter
+        # versions they were computed from), else None.
+        self._prepared_weights: list[dict[str, Any]] | None = None
+        self._prepared_versions: tuple[int, ...] | None = None
+        self._prepared_depth = 0
+        self._neighbour_indices: dict[tuple[int, str], torch.Tensor] = {}
+
+    # ------------------------------------------------------- inference weights
+    def _param_versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self.parameters())
+
+    @torch.no_grad()
+    def _inference_weights(self) -> list[dict[str, Any]]:
+        """Per-round weights of the inference kernels (folded, contiguous).
+
+        Round ``r``: ``w_uv`` ``[E, f, 2w]`` (the source and target blocks of
+        the first edge layer side by side: ``U | V`` in one GEMM), ``w_k`` and
+        ``b_k`` (its context block and bias); the node MLP's first layer as
+        ``w_x`` (node block), ``w_c`` (context block), ``w_m`` (the folded
+        message block ``W_3 W_Nm``), ``b`` (its bias) and ``b_m`` (its bias
+        plus the folded ``b_3 W_Nm``, used when there are messages). The last
+        entry also holds the global MLP's ``g_w_c``, ``g_w_m``, ``g_b``,
+        ``g_b_m`` (folded with the last round's edge MLP).
+        """
+        out: list[dict[str, Any]] = []
+        cd = self.context_dim
+        e = self.ensemble_size
+        for edge, node in zip(self.edge_mlps, self.node_mlps, strict=True):
+            w1 = edge.first.weight
+            f = (w1.shape[1] - cd) // 2
+            wn = node.first.weight
+            w_msg = wn[:, f + cd :]
+            entry = {
+                "w_uv": torch.cat((w1[:, :f], w1[:, f : 2 * f]), dim=-1),
+                "w_k": w1[:, 2 * f :].contiguous(),
+                "b_k": edge.first.bias.unsqueeze(1),
+                "w_x": wn[:, :f].contiguous(),
+                "w_c": wn[:, f : f + cd].contiguous(),
+                "w_m": torch.bmm(edge.last.weight, w_msg),
+                "b": node.first.bias.unsqueeze(1),
+                "b_m": torch.baddbmm(
+                    node.first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), w_msg
+                ),
+                "edge_members": [edge.member_params(i) for i in range(e)],
+                "node_members": [node.member_params(i) for i in range(e)],
+            }
+            out.append(entry)
+        edge = self.edge_mlps[-1]
+        first = self.global_mlp.first
+        g_msg = first.weight[:, cd:]
+        out[-1].update(
+            {
+                "g_w_c": first.weight[:, :cd].contiguous(),
+                "g_w_m": torch.bmm(edge.last.weight, g_msg),
+                "g_b": first.bias.unsqueeze(1),
+                "g_b_m": torch.baddbmm(
+                    first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), g_msg
+                ),
+            }
+        )
+        return out
+
+    @contextmanager
+    def prepared(self) -> Iterator[GNNEnsembleNet]:
+        """Compute the folded inference weights once for a block of forward calls.
+
+        Inside the block, every forward pass without autograd (``torch.no_grad``
+        or ``inference_mode``) reuses the folded and re-laid-out weights
+        (performance.md §4, step 3) instead of recomputing them per model
+        step; the results are the same. The planner and
+        :meth:`ObjectCentricModelEnv.imagine` enter it once per planning call.
+        The cache is keyed on the parameters' version counters, so an
+        in-place update (an optimiser step, ``load_state_dict``) inside the
+        block triggers a recomputation; forward passes with autograd never
+        use it. Nesting is allowed.
+
+        Examples:
+            >>> import torch
+            >>> net = GNNEnsemble(agent_dim=4, object_dim=6, action_dim=2, hidden=16).module
+            >>> with torch.no_grad(), net.prepared():
+            ...     g, x = net(torch.zeros(3, 5, 4), torch.zeros(3, 5, 2, 6), torch.zeros(3, 2))
+            >>> x.shape
+            torch.Size([3, 5, 2, 6])
+        """
+        if self._prepared_depth == 0:
+            # Computed on entry, so that compiled code (which cannot check the
+            # versions) finds them too.
+            self._prepared_weights = self._inference_weights()
+            self._prepared_versions = self._param_versions()
+        self._prepared_depth += 1
+        try:
+            yield self
+        finally:
+            self._prepared_depth -= 1
+            if self._prepared_depth == 0:
+                self._prepared_weights = None
+                self._prepared_versions = None
+
+    def _current_inference_weights(self) -> list[dict[str, Any]]:
+        if self._prepared_depth == 0:
+            return self._inference_weights()
+        versions = self._param_versions()
+        if self._prepared_weights is None or versions != self._prepared_versions:
+            self._prepared_weights = self._inference_weights()
+            self._prepared_versions = versions
+        return self._prepared_weights
 
     def _mean_hidden_messages(
         self, edge: EnsembleMLP, h: torch.Tensor, c: torch.Tensor
@@ -145,7 +253,7 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         flat = h.reshape(e, m * n, f)
         u = torch.bmm(flat, weight[:, :f]).view(e, m, n, 1, w)
         v = torch.bmm(flat, weight[:, f : 2 * f]).view(e, m, 1, n, w)
-        k = torch.baddbmm(edge.first.bias.unsqueeze(1), c, weight[:, 2 * f :])
+        k = add_bias_bmm(edge.first.bias.unsqueeze(1), c, weight[:, 2 * f :])
         pre = (u + k.view(e, m, 1, 1, w)) + v
         hidden = edge.hidden_from_preactivation(off_diagonal(pre))
         return hidden.mean(dim=-2)
@@ -163,14 +271,14 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         first = node.first
         w = first.out_features
         weight = first.weight
-        ctx = torch.baddbmm(first.bias.unsqueeze(1), c, weight[:, f : f + cd])
+        ctx = add_bias_bmm(first.bias.unsqueeze(1), c, weight[:, f : f + cd])
         pre = torch.bmm(h.reshape(e, m * n, f), weight[:, :f]).view(e, m, n, w)
         pre = pre + ctx.view(e, m, 1, w)
         if hbar is not None:
             w_msg = weight[:, f + cd :]
             folded_w = torch.bmm(edge.last.weight, w_msg)
             folded_b = torch.bmm(edge.last.bias.unsqueeze(1), w_msg)
-            msg = torch.baddbmm(folded_b, hbar.reshape(e, m * n, -1), folded_w)
+            msg = add_bias_bmm(folded_b, hbar.reshape(e, m * n, -1), folded_w)
             pre = pre + msg.view(e, m, n, w)
         return node.last(node.hidden_from_preactivation(pre))
 
@@ -179,12 +287,12 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
     ) -> torch.Tensor:
         first = self.global_mlp.first
         cd = self.context_dim
-        pre = torch.baddbmm(first.bias.unsqueeze(1), c, first.weight[:, :cd])
+        pre = add_bias_bmm(first.bias.unsqueeze(1), c, first.weight[:, :cd])
         if hbar is not None:
             w_msg = first.weight[:, cd:]
             folded_w = torch.bmm(edge.last.weight, w_msg)
             folded_b = torch.bmm(edge.last.bias.unsqueeze(1), w_msg)
-            pre = pre + torch.baddbmm(folded_b, hbar.mean(dim=-2), folded_w)
+            pre = pre + add_bias_bmm(folded_b, hbar.mean(dim=-2), folded_w)
         return self.global_mlp.last(self.global_mlp.hidden_from_preactivation(pre))
 
     def _core(
@@ -196,6 +304,11 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         c = torch.cat([g, a], dim=-1)
         h = x if s is None else torch.cat([x, s], dim=-1)
+        if not torch.is_grad_enabled():
+            if not torch.compiler.is_compiling():
+                return self._core_inference(c, h)
+            if self._prepared_weights is not None:
+                return self._core_compiled_prepared(c, h, self._prepared_weights)
         n = h.shape[-2]
         hbar = None
         edge = self.edge_mlps[0]
@@ -203,6 +316,138 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
             hbar = self._mean_hidden_messages(edge, h, c) if n > 1 else None
             h = self._node_update(node, edge, h, c, hbar)
         return self._global_update(edge, c, hbar), h
+
+    # -------------------------------------------------- inference (no autograd)
+    def _core_compiled_prepared(
+        self, c: torch.Tensor, h: torch.Tensor, weights: list[dict[str, Any]]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batched formulation on the weights of :meth:`prepared` (``torch.compile``).
+
+        Inside a compiled rollout the folded weights are then inputs of the
+        graph instead of two extra GEMMs per model step.
+        """
+        e, m, n, _ = h.shape
+        hbar = None
+        for p, edge, node in zip(weights, self.edge_mlps, self.node_mlps, strict=True):
+            f = h.shape[-1]
+            w = edge.first.out_features
+            flat = h.reshape(e, m * n, f)
+            if n > 1:
+                uv = torch.bmm(flat, p["w_uv"])
+                k = add_bias_bmm(p["b_k"], c, p["w_k"])
+                pre = (uv[..., :w].view(e, m, n, 1, w) + k.view(e, m, 1, 1, w)) + uv[
+                    ..., w:
+                ].view(e, m, 1, n, w)
+                hbar = edge.hidden_from_preactivation(off_diagonal(pre)).mean(dim=-2)
+            else:
+                hbar = None
+            wn = node.first.out_features
+            bias = p["b"] if hbar is None else p["b_m"]
+            ctx = add_bias_bmm(bias, c, p["w_c"])
+            pre = torch.bmm(flat, p["w_x"]).view(e, m, n, wn) + ctx.view(e, m, 1, wn)
+            if hbar is not None:
+                msg = torch.bmm(hbar.reshape(e, m * n, -1), p["w_m"])
+                pre = pre + msg.view(e, m, n, wn)
+            h = node.last(node.hidden_from_preactivation(pre))
+        p = weights[-1]
+        if hbar is None:
+            pre = add_bias_bmm(p["g_b"], c, p["g_w_c"])
+        else:
+            pre = add_bias_bmm(p["g_b_m"], c, p["g_w_c"])
+            pre = pre + torch.bmm(hbar.mean(dim=-2), p["g_w_m"])
+        mlp = self.global_mlp
+        return mlp.last(mlp.hidden_from_preactivation(pre)), h
+
+    def _core_inference(
+        self, c: torch.Tensor, h: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_core` without autograd, with per-member kernels (same maths).
+
+        The edge chain (the bulk of the work, ``N(N-1)`` rows per graph) runs
+        member by member: one member's ``[M N (N-1), w]`` edge tensor stays in
+        the CPU's L2 cache through the whole chain, every LayerNorm applies
+        its member's affine inside ATen's fused kernel, and every Linear is a
+        plain 2-D GEMM. The folded weights come from :meth:`prepared` when
+        inside that block. Eager CPU inference only; autograd and
+        ``torch.compile`` take the batched formulation.
+        """
+        weights = self._current_inference_weights()
+        n = h.shape[-2]
+        hbar = None
+        for p, edge, node in zip(weights, self.edge_mlps, self.node_mlps, strict=True):
+            hbar = self._member_messages(edge, p, h, c) if n > 1 else None
+            h = self._member_node_update(node, p, h, c, hbar)
+        p = weights[-1]
+        if hbar is None:
+            pre = torch.baddbmm(p["g_b"], c, p["g_w_c"])
+        else:
+            pre = torch.baddbmm(p["g_b_m"], hbar.mean(dim=-2), p["g_w_m"])
+            pre = torch.baddbmm(pre, c, p["g_w_c"])
+        mlp = self.global_mlp
+        return mlp.last(mlp.hidden_from_preactivation(pre)), h
+
+    def _member_messages(
+        self,
+        edge: EnsembleMLP,
+        p: dict[str, Any],
+        h: torch.Tensor,
+        c: torch.Tensor,
+    ) -> torch.Tensor:
+        """Mean over ``j != i`` of the last hidden edge state, ``[E, M, N, w]``."""
+        e, m, n, f = h.shape
+        w = edge.first.out_features
+        uv = torch.bmm(h.reshape(e, m * n, f), p["w_uv"])
+        k = torch.baddbmm(p["b_k"], c, p["w_k"])
+        uk = uv[..., :w].view(e, m, n, 1, w) + k.view(e, m, 1, 1, w)
+        v = uv[..., w:].view(e, m, n, w)
+        col = self._neighbour_index(n, h.device)
+        out = torch.empty(e, m, n, w, dtype=h.dtype, device=h.device)
+        for member in range(e):
+            # V_j gathered in off-diagonal order [M, N (N-1), w], then + U_i + K.
+            pre = torch.index_select(v[member], 1, col)
+            pre.view(m, n, n - 1, w).add_(uk[member])
+            pre = pre.view(-1, w)
+            hid = edge.member_hidden_from_preactivation(
+                member, pre, p["edge_members"][member]
+            )
+            torch.mean(hid.reshape(m, n, n - 1, w), dim=2, out=out[member])
+        return out
+
+    def _neighbour_index(self, n: int, device: torch.device) -> torch.Tensor:
+        """``j`` of the off-diagonal pairs ``(i, j)``, row-major (as :func:`off_diagonal`)."""
+        key = (n, str(device))
+        index = self._neighbour_indices.get(key)
+        if index is None:
+            i, j = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+            index = j[i != j].to(device)
+            self._neighbour_indices[key] = index
+        return index
+
+    def _member_node_update(
+        self,
+        node: EnsembleMLP,
+        p: dict[str, Any],
+        h: torch.Tensor,
+        c: torch.Tensor,
+        hbar: torch.Tensor | None,
+    ) -> torch.Tensor:
+        e, m, n, f = h.shape
+        w = node.first.out_features
+        # Out-of-place GEMMs throughout (FlopCounterMode does not see in-place ones).
+        if hbar is None:
+            pre = torch.baddbmm(p["b"], h.reshape(e, m * n, f), p["w_x"])
+        else:
+            pre = torch.baddbmm(p["b_m"], hbar.view(e, m * n, -1), p["w_m"])
+            pre = torch.baddbmm(pre, h.reshape(e, m * n, f), p["w_x"])
+        pre.view(e, m, n, w).add_(torch.bmm(c, p["w_c"]).view(e, m, 1, w))
+        out = torch.empty(
+            e, m * n, node.last.out_features, dtype=h.dtype, device=h.device
+        )
+        for member in range(e):
+            params = p["node_members"][member]
+            hid = node.member_hidden_from_preactivation(member, pre[member], params)
+            node.member_output(member, hid, out[member], params)
+        return out.view(e, m, n, -1)
 
 
 class GNNEnsemble(TensorDictModule):

@@ -18,6 +18,7 @@ __all__ = [
     "EnsembleLayerNorm",
     "EnsembleLinear",
     "EnsembleMLP",
+    "add_bias_bmm",
     "ensemble_init_",
 ]
 
@@ -55,6 +56,22 @@ def ensemble_init_(
         else:
             weight.normal_(0.0, std)
     return weight
+
+
+def add_bias_bmm(
+    bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor
+) -> torch.Tensor:
+    """``bias + x @ weight`` (``torch.baddbmm``; under ``torch.compile`` a bmm plus an add).
+
+    ATen's ``baddbmm`` first copies the broadcast bias over the whole output
+    and then accumulates the GEMM into it; compiled, that copy is a separate
+    pass over the output, while a plain ``bmm`` followed by the add lets
+    inductor fuse the bias into the consumer (LayerNorm, activation). Eager
+    keeps ``baddbmm`` (same values up to float rounding).
+    """
+    if torch.compiler.is_compiling():
+        return torch.bmm(x, weight) + bias
+    return torch.baddbmm(bias, x, weight)
 
 
 class EnsembleLinear(nn.Module):
@@ -112,7 +129,7 @@ class EnsembleLinear(nn.Module):
         if self.bias is None:
             out = torch.bmm(flat, self.weight)
         else:
-            out = torch.baddbmm(self.bias.unsqueeze(1), flat, self.weight)
+            out = add_bias_bmm(self.bias.unsqueeze(1), flat, self.weight)
         return out.view(*shape[:-1], self.out_features)
 
     def extra_repr(self) -> str:
@@ -156,6 +173,12 @@ class EnsembleLayerNorm(nn.Module):
 
 
 _ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
+
+MemberParams = tuple[
+    list[tuple[torch.Tensor, torch.Tensor | None]],
+    list[tuple[torch.Tensor, torch.Tensor, float]],
+]
+"""One member's ``(linears, norms)`` (see :meth:`EnsembleMLP.member_params`)."""
 
 
 class EnsembleMLP(nn.Module):
@@ -243,6 +266,84 @@ class EnsembleMLP(nn.Module):
             h = self._block(i, self.linears[i](h))
         return h
 
+    def member_params(self, member: int) -> MemberParams:
+        """Member ``member``'s weights as plain tensors, for the inference kernels.
+
+        Returns ``(linears, norms)``: ``[(weight [in, out], bias [out] or None)]``
+        per Linear layer and ``[(gamma, beta, eps)]`` per LayerNorm (views,
+        no copies). Callers that run many forward passes with fixed weights
+        can compute this once (see ``GNNEnsembleNet.prepared``).
+        """
+        linears = [
+            (lin.weight[member], None if lin.bias is None else lin.bias[member])
+            for lin in self.linears
+        ]
+        norms = [
+            (norm.weight[member], norm.bias[member], norm.eps) for norm in self.norms
+        ]
+        return linears, norms
+
+    @staticmethod
+    def _member_linear(
+        layer: tuple[torch.Tensor, torch.Tensor | None],
+        x: torch.Tensor,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        weight, bias = layer
+        if bias is None:
+            return torch.mm(x, weight, out=out)
+        return torch.addmm(bias, x, weight, out=out)
+
+    def member_output(
+        self,
+        member: int,
+        hidden: torch.Tensor,
+        out: torch.Tensor | None = None,
+        params: MemberParams | None = None,
+    ) -> torch.Tensor:
+        """The output layer of member ``member`` on a 2-D ``[rows, hidden]`` (one GEMM).
+
+        ``out`` (optional, ``[rows, out]``) receives the result; ``params``
+        is :meth:`member_params` (computed here when omitted).
+        """
+        linears = (params or self.member_params(member))[0]
+        return self._member_linear(linears[-1], hidden, out)
+
+    def member_hidden_from_preactivation(
+        self, member: int, pre: torch.Tensor, params: MemberParams | None = None
+    ) -> torch.Tensor:
+        """:meth:`hidden_from_preactivation` of one member on a 2-D ``[rows, hidden]`` input.
+
+        The inference kernel of the dense GNN (no autograd): each LayerNorm
+        takes member ``member``'s affine directly (one fused ATen kernel, no
+        separate ``addcmul``), the Linear layers are single 2-D GEMMs on
+        contiguous member weights, and the activation runs in place. ``pre``
+        must be a fresh intermediate the caller does not read again (it may
+        be overwritten when the MLP has no LayerNorm). ``params`` is
+        :meth:`member_params` (computed here when omitted).
+        """
+        linears, norms = params or self.member_params(member)
+        h = pre
+        for i in range(self.num_layers):
+            if i > 0:
+                h = self._member_linear(linears[i], h)
+            if norms:
+                gamma, beta, eps = norms[i]
+                h = torch.nn.functional.layer_norm(h, (h.shape[-1],), gamma, beta, eps)
+            h = _act_inplace(self.act, h)
+        return h
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply the MLP to ``x`` of shape ``[E, *, in]``."""
         return self.last(self.hidden_from_preactivation(self.first(x)))
+
+
+def _act_inplace(act: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Apply ``act`` in place on an intermediate ``x`` (inference kernels only)."""
+    if isinstance(act, nn.ReLU):
+        return torch.relu_(x)
+    if isinstance(act, nn.Tanh):
+        return torch.tanh_(x)
+    if isinstance(act, nn.SiLU):
+        return torch.nn.functional.silu(x, inplace=True)
+    return act(x)

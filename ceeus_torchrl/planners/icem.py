@@ -174,7 +174,8 @@ class ICEMPlanner(MPCPlannerBase):
     reduction) is wrapped in ``torch.compile``. The default (``None``) compiles
     only on CUDA, where planning is launch-bound. On CPU compiling pays off in
     long runs only: with the CONSTRUCTION GNN one planning call went from
-    1.7 s to 0.75 s (1 thread; 1.3 s to 0.57 s with 2), but the first call
+    1.1-1.4 s eager to 0.7-0.77 s compiled (1 thread, medians on a shared
+    2-core machine), but the first call
     compiled for 2-4 minutes on a loaded 2-core machine (about 20 s once
     inductor's on-disk cache holds it), since the whole H-step loop is
     unrolled (``compile_scope="rollout"``, the fastest). ``compile_scope="step"``
@@ -791,6 +792,15 @@ class ICEMPlanner(MPCPlannerBase):
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Plan from every state of ``tensordict`` and return the actions ``[*B, *action_shape]``."""
+        prepared = getattr(self.env, "prepared", None)
+        if not callable(prepared):
+            return self._planning(tensordict)
+        # The models' inference weights (e.g. the GNN's folded layers) are
+        # computed once for the whole call instead of at every model step.
+        with prepared():
+            return self._planning(tensordict)
+
+    def _planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         batch_shape = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch_shape) != 1 else tensordict
         batch = flat.batch_size[0]
