@@ -140,6 +140,15 @@ def block_colors(num_blocks: int) -> list[tuple[float, float, float]]:
     return [colorsys.hsv_to_rgb(i / num_blocks, 0.8, 0.9) for i in range(num_blocks)]
 
 
+# Both backends: the floor, and the table as an infinite plane at TABLE_HEIGHT.
+_FLOOR_AND_TABLE = f"""\
+    <geom name="floor0" pos="0.8 0.75 0" size="0.85 0.7 1" type="plane" condim="3" material="floor_mat"/>
+    <body name="floor0" pos="0.8 0.75 0">
+      <geom name="table0" pos="0 0 {TABLE_HEIGHT}" size="2.6 2.6 1" type="plane" condim="3" material="ceeus_table_mat"/>
+    </body>
+"""
+
+
 def _fmt(values: tuple[float, ...] | list[float] | np.ndarray) -> str:
     return " ".join(f"{float(v):.6g}" for v in values)
 
@@ -224,11 +233,7 @@ def construction_scene_xml(
     <headlight ambient="0.3 0.3 0.3"/>
   </visual>
   <worldbody>
-    <geom name="floor0" pos="0.8 0.75 0" size="0.85 0.7 1" type="plane" condim="3" material="floor_mat"/>
-    <body name="floor0" pos="0.8 0.75 0">
-      <geom name="table0" pos="0 0 {TABLE_HEIGHT}" size="2.6 2.6 1" type="plane" condim="3" material="ceeus_table_mat"/>
-    </body>
-    <include file="{assets.robot_xml}"/>
+{_FLOOR_AND_TABLE}    <include file="{assets.robot_xml}"/>
     {world}
   </worldbody>
   {_FINGER_ACTUATORS}
@@ -290,11 +295,7 @@ def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
     <headlight ambient="0.3 0.3 0.3"/>
   </visual>
   <worldbody>
-    <geom name="floor0" pos="0.8 0.75 0" size="0.85 0.7 1" type="plane" condim="3" material="floor_mat"/>
-    <body name="floor0" pos="0.8 0.75 0">
-      <geom name="table0" pos="0 0 {TABLE_HEIGHT}" size="2.6 2.6 1" type="plane" condim="3" material="ceeus_table_mat"/>
-    </body>
-    <body mocap="true" name="robot0:mocap" pos="{start}" quat="{down}"/>
+{_FLOOR_AND_TABLE}    <body mocap="true" name="robot0:mocap" pos="{start}" quat="{down}"/>
     <body name="robot0:gripper_link" pos="{start}" quat="{down}" childclass="simple_gripper" gravcomp="1">
       <freejoint name="robot0:gripper_free"/>
       <inertial pos="-0.0585 0 0" mass="1.5" diaginertia="0.0024 0.0019 0.0013"/>
