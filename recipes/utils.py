@@ -186,19 +186,6 @@ def planner_kwargs(cfg: Mapping) -> dict:
     return {key: cfg[key] for key in PLANNER_KEYS}
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    """Write with ``torch.save`` to a temporary file, then rename over ``path``.
-
-    A crash mid-write leaves the previous file intact.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def plot_history(history: list[dict], keys: Iterable[str], path: Path, title: str) -> None:
     """Plot metrics (one line each) over iterations and save a PNG atomically."""
     keys = list(keys)
@@ -572,7 +559,7 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: DictConfig, histor
     swapped in by renames, so a crash at any point leaves a complete previous
     checkpoint (``resume/`` or, mid-swap, ``resume.old/``).
     """
-    from ceeus_torchrl.models import save_world_model
+    from ceeus_torchrl.models import atomic_torch_save, save_world_model
 
     ckpt_dir = run_dir / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ceeus_torchrl.models.checkpoint import (
+    atomic_torch_save,
     build_world_model,
     load_world_model,
     save_world_model,
@@ -38,6 +39,7 @@ __all__: list[str] = [
     "RunningNormalizer",
     "TrainResult",
     "Transitions",
+    "atomic_torch_save",
     "build_world_model",
     "ensemble_init_",
     "load_world_model",

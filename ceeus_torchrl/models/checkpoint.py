@@ -15,7 +15,7 @@ from ceeus_torchrl.models.gnn import GNNEnsemble
 from ceeus_torchrl.models.mlp import MLPEnsemble
 from ceeus_torchrl.models.training import EnsembleTrainer
 
-__all__ = ["build_world_model", "load_world_model", "save_world_model"]
+__all__ = ["atomic_torch_save", "build_world_model", "load_world_model", "save_world_model"]
 
 FORMAT = "ceeus_torchrl.world_model/1"
 _CLASSES = {"GNNEnsemble": GNNEnsemble, "MLPEnsemble": MLPEnsemble}
@@ -63,10 +63,28 @@ def save_world_model(
         "trainer": None if trainer is None else trainer.state_dict(),
         "extra": dict(extra) if extra else {},
     }
+    return atomic_torch_save(payload, path)
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file in the same folder, then rename it over ``path``.
+
+    A crash mid-write leaves the previous file intact (and no partial file).
+
+    Args:
+        obj: what to save.
+        path: destination file.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
