@@ -2,17 +2,21 @@
 
 Run ``python benchmarks/bench_planner.py`` (options: ``--threads``,
 ``--repeats``, ``--settings construction playground``, ``--no-compile``,
-``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
+``--rollout-scope``, ``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
 E 5, 4 blocks, GNN width 128; PLAYGROUND: same with 4 objects, width 64 and
 static features) it builds one :class:`~ceeus_torchrl.envs.ObjectCentricModelEnv`
 over a :class:`~ceeus_torchrl.models.GNNEnsemble` with the ensemble
 disagreement reward, and times one planning call of
 
 * ``icem compiled``: :class:`~ceeus_torchrl.planners.ICEMPlanner`, tensor fast
-  path, ``compile=True`` (the whole rollout; the first, compiling call is
-  excluded from the timings and reported);
-* ``icem compiled/step``: the same with ``compile_scope="step"`` (one model
-  step compiled, much shorter compile);
+  path, ``compile=True`` (its default ``compile_scope="step"``: one imagined
+  step compiled; the first, compiling call is excluded from the timings and
+  reported);
+* ``icem compiled/rollout``: the same with the whole 30-step rollout in one
+  graph (only with ``--rollout-scope``: its first compile takes minutes);
+* ``icem compiled bf16``: ``icem compiled`` with ``matmul_dtype="bfloat16"``
+  (the model's hidden GEMMs in bfloat16; not the paper's precision; skip
+  with ``--no-bf16``);
 * ``icem eager``: the same, ``compile=False``;
 * ``icem env.rollout``: the same planner forced onto TorchRL's ``env.rollout``;
 * ``torchrl CEMPlanner``: TorchRL's ``CEMPlanner`` on the same env and budget
@@ -23,10 +27,18 @@ disagreement reward, and times one planning call of
 
 as the median (and minimum) over ``--repeats`` calls, interleaved round-robin in
 shuffled order so that load from other processes hits all variants alike. It
-prints the ratios against ``torchrl CEMPlanner`` (target >= 2x) and against the
-scatter GNN (target >= 5x), and the matmul FLOP/s achieved by the planner
-(FLOPs counted with ``torch.utils.flop_counter`` on one call) as a fraction of
-the measured fp32 ``torch.mm`` peak at the same thread count (target >= 50 %).
+prints the ratios of the fastest float32 iCEM against ``torchrl CEMPlanner``
+(target >= 2x) and against the scatter GNN (target >= 5x), the same for
+bfloat16, and the matmul FLOP/s achieved by each planner (FLOPs counted with
+``torch.utils.flop_counter`` on one call) as a fraction of the measured fp32
+``torch.mm`` peak at the same thread count (target >= 50 %).
+
+Whether bfloat16 keeps the plans: from ``--agreement-states`` random states,
+the float32 and bfloat16 planners plan with the same seed, and a second
+float32 planner with another seed; every final plan (the elite mean) is then
+scored by a float32 rollout of the model (its summed disagreement reward).
+bfloat16 counts as equivalent when its plans score like the float32 ones,
+i.e. their difference is within the seed-to-seed spread of float32 itself.
 """
 
 from __future__ import annotations
@@ -48,15 +60,17 @@ from torch.utils.flop_counter import FlopCounterMode
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.modules import CEMPlanner, WorldModelWrapper
 
-from ceeus_torchrl.envs import ObjectCentricModelEnv
-from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
-from ceeus_torchrl.models import GNNEnsemble
-from ceeus_torchrl.planners import ICEMPlanner, icem_settings
-from ceeus_torchrl.rewards import EnsembleDisagreementReward
-
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
+
+from _common import matmul_peak_gflops, set_threads  # noqa: E402
+
+from ceeus_torchrl.envs import ObjectCentricModelEnv  # noqa: E402
+from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS  # noqa: E402
+from ceeus_torchrl.models import GNNEnsemble  # noqa: E402
+from ceeus_torchrl.planners import ICEMPlanner, icem_settings  # noqa: E402
+from ceeus_torchrl.rewards import EnsembleDisagreementReward  # noqa: E402
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "construction": {
@@ -143,14 +157,6 @@ def _scatter_gnn(model: GNNEnsemble, setting: dict[str, Any]) -> Any | None:
     )
 
 
-def matmul_peak(threads: int) -> tuple[float, str]:
-    """Best fp32 ``torch.mm`` FLOP/s at the current thread count (``_common``)."""
-    from _common import matmul_peak_gflops  # noqa: PLC0415
-
-    _, best = matmul_peak_gflops()
-    return best * 1e9, f"_common.matmul_peak_gflops, n=1024, {threads} thread(s)"
-
-
 def _count_flops(call: Callable[[], Any]) -> float:
     counter = FlopCounterMode(display=False)
     with counter:
@@ -159,7 +165,14 @@ def _count_flops(call: Callable[[], Any]) -> float:
 
 
 def bench_setting(
-    name: str, threads: int, repeats: int, use_compile: bool, seed: int = 0
+    name: str,
+    threads: int,
+    repeats: int,
+    use_compile: bool,
+    rollout_scope: bool = False,
+    bf16: bool = True,
+    agreement_states: int = 8,
+    seed: int = 0,
 ) -> dict[str, Any]:
     setting = SETTINGS[name]
     torch.manual_seed(seed)
@@ -172,17 +185,25 @@ def bench_setting(
     settings = {**icem_settings(setting["task"]), **BUDGET}
 
     planners: dict[str, Callable[[], Any]] = {}
+    icem_of: dict[int, ICEMPlanner] = {}
     first_call: dict[str, float] = {}
 
     def make_icem(env_: ObjectCentricModelEnv, **kw: Any) -> Callable[[], Any]:
         planner = ICEMPlanner(env_, **settings, seed=seed, **kw)
-        return lambda: planner(real.clone())
+        call = lambda: planner(real.clone())  # noqa: E731
+        icem_of[id(call)] = planner
+        return call
 
     if use_compile:
         planners["icem compiled"] = make_icem(env, compile=True)
-        planners["icem compiled/step"] = make_icem(
-            env, compile=True, compile_scope="step"
-        )
+        if bf16:
+            planners["icem compiled bf16"] = make_icem(
+                env, compile=True, matmul_dtype="bfloat16"
+            )
+        if rollout_scope:
+            planners["icem compiled/rollout"] = make_icem(
+                env, compile=True, compile_scope="rollout"
+            )
     planners["icem eager"] = make_icem(env, compile=False)
     planners["icem env.rollout"] = make_icem(env, compile=False, use_fast_path=False)
     cem = CEMPlanner(
@@ -203,15 +224,23 @@ def bench_setting(
     times: dict[str, list[float]] = {label: [] for label in planners}
     order = list(planners)
     rng = random.Random(seed)
+    peaks: dict[torch.dtype, list[float]] = {torch.float32: [], torch.bfloat16: []}
     for _ in range(repeats):
         rng.shuffle(order)
         for label in order:
             t0 = time.perf_counter()
             planners[label]()
             times[label].append(time.perf_counter() - t0)
+        # The peak is probed in every round too, so that it sees the same load.
+        for dtype, samples in peaks.items():
+            samples.append(matmul_peak_gflops(dtype=dtype, repeats=3)[1] * 1e9)
 
     flops = _count_flops(planners["icem eager"])
-    peak, peak_source = matmul_peak(threads)
+    peak, bf16_peak = max(peaks[torch.float32]), max(peaks[torch.bfloat16])
+    peak_source = (
+        f"best torch.mm n=1024 over {repeats} rounds interleaved with the planners, "
+        f"{threads} thread(s)"
+    )
     result: dict[str, Any] = {
         "setting": name,
         "threads": threads,
@@ -228,6 +257,7 @@ def bench_setting(
         "matmul_gflop_per_call": flops / 1e9,
         "peak_gflops": peak / 1e9,
         "peak_source": peak_source,
+        "bf16_peak_gflops": bf16_peak / 1e9,
     }
     result["first_action_max_abs_diff_vs_eager"] = {
         k: float((v - first_action["icem eager"]).abs().max())
@@ -238,7 +268,8 @@ def bench_setting(
     icems = [
         k
         for k in med
-        if k.startswith("icem") and "scatter" not in k and "rollout" not in k
+        if k.startswith("icem")
+        and not any(w in k for w in ("scatter", "env.rollout", "bf16"))
     ]
     best = min(icems, key=med.__getitem__)
     result["fastest_icem"] = best
@@ -246,6 +277,21 @@ def bench_setting(
     result["speedup_eager_vs_cem"] = med["torchrl CEMPlanner"] / med["icem eager"]
     if "icem scatter-GNN" in med:
         result["speedup_vs_scatter"] = med["icem scatter-GNN"] / med[best]
+    if "icem compiled bf16" in med:
+        bf = med["icem compiled bf16"]
+        result["bf16_speedup_vs_cem"] = med["torchrl CEMPlanner"] / bf
+        result["bf16_speedup_vs_fp32"] = med[best] / bf
+        if "icem scatter-GNN" in med:
+            result["bf16_speedup_vs_scatter"] = med["icem scatter-GNN"] / bf
+        result["bf16_fraction_of_bf16_peak"] = flops / bf / bf16_peak
+        if agreement_states > 0:
+            result["bf16_agreement"] = _plan_agreement(
+                env,
+                icem_of[id(planners["icem compiled"])],
+                icem_of[id(planners["icem compiled bf16"])],
+                setting,
+                agreement_states,
+            )
     result["achieved_gflops"] = {
         k: flops / v / 1e9
         for k, v in med.items()
@@ -255,6 +301,55 @@ def bench_setting(
         k: v * 1e9 / peak for k, v in result["achieved_gflops"].items()
     }
     return result
+
+
+def _plan_score(
+    env: ObjectCentricModelEnv, state: TensorDict, plan: torch.Tensor
+) -> float:
+    """Summed reward of ``plan`` ``[1, H, A]`` in a float32 rollout of the model."""
+    with torch.no_grad():
+        start = env.expand_state(state.unsqueeze(0))
+        return float(env.imagine(start, plan).sum())
+
+
+def _plan_agreement(
+    env: ObjectCentricModelEnv,
+    fp32: ICEMPlanner,
+    bf16: ICEMPlanner,
+    setting: dict[str, Any],
+    states: int,
+) -> dict[str, float]:
+    """Scores of float32 and bfloat16 plans from the same states (module doc)."""
+    scores: dict[str, list[float]] = {"fp32": [], "fp32 other seed": [], "bf16": []}
+    action_diff = []
+    for i in range(states):
+        torch.manual_seed(1000 + i)
+        state = _state_spec(setting).rand()
+        plans = {}
+        for label, planner, seed in (
+            ("fp32", fp32, i),
+            ("fp32 other seed", fp32, 10_000 + i),
+            ("bf16", bf16, i),
+        ):
+            planner.set_seed(seed)
+            planner.reset()
+            action = planner(state.clone())["action"]
+            plans[label] = (action, planner.last_plan["elite_mean"].clone())
+            scores[label].append(_plan_score(env, state, plans[label][1]))
+        action_diff.append(float((plans["bf16"][0] - plans["fp32"][0]).abs().max()))
+    fp32_scores = torch.tensor(scores["fp32"])
+    out = {f"mean_score {k}": statistics.mean(v) for k, v in scores.items()}
+    out["mean_abs_score_diff bf16 vs fp32"] = float(
+        (torch.tensor(scores["bf16"]) - fp32_scores).abs().mean()
+    )
+    out["mean_abs_score_diff fp32 seed vs seed"] = float(
+        (torch.tensor(scores["fp32 other seed"]) - fp32_scores).abs().mean()
+    )
+    out["median_first_action_max_abs_diff bf16 vs fp32"] = statistics.median(
+        action_diff
+    )
+    out["states"] = states
+    return out
 
 
 def _print(result: dict[str, Any]) -> None:
@@ -281,6 +376,24 @@ def _print(result: dict[str, Any]) -> None:
         print(
             f"speed-up of {best} over the scatter GNN: {result['speedup_vs_scatter']:.2f}x (target >= 5x)"
         )
+    if "bf16_speedup_vs_fp32" in result:
+        scatter = result.get("bf16_speedup_vs_scatter")
+        print(
+            f"icem compiled bf16: {result['bf16_speedup_vs_fp32']:.2f}x over {best}, "
+            f"{result['bf16_speedup_vs_cem']:.2f}x over torchrl CEMPlanner"
+            + (f", {scatter:.2f}x over the scatter GNN" if scatter else "")
+            + f"; {100 * result['bf16_fraction_of_bf16_peak']:.1f} % of the bf16 peak "
+            f"({result['bf16_peak_gflops']:.0f} GFLOP/s)"
+        )
+    if "bf16_agreement" in result:
+        agree = result["bf16_agreement"]
+        print(
+            f"bf16 plans vs fp32 over {agree['states']} states, scored by a float32 "
+            "rollout (summed reward; higher is better):"
+        )
+        for k, v in agree.items():
+            if k != "states":
+                print(f"  {k:<48} {v:10.4f}")
     print(
         f"matmul work per call: {result['matmul_gflop_per_call']:.1f} GFLOP; fp32 peak "
         f"{result['peak_gflops']:.0f} GFLOP/s ({result['peak_source']})"
@@ -308,16 +421,36 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "--no-compile", action="store_true", help="skip the compiled variant"
     )
     parser.add_argument(
+        "--no-bf16", action="store_true", help="skip the bfloat16 variant"
+    )
+    parser.add_argument(
+        "--agreement-states",
+        type=int,
+        default=8,
+        help="states of the bf16-vs-fp32 plan comparison (0: skip)",
+    )
+    parser.add_argument(
+        "--rollout-scope",
+        action="store_true",
+        help="also time compile_scope='rollout' (minutes to compile)",
+    )
+    parser.add_argument(
         "--json", type=Path, default=None, help="also write the results here"
     )
     args = parser.parse_args(argv)
-    from _common import set_threads  # noqa: PLC0415
-
     set_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     results = []
     for name in args.settings:
-        result = bench_setting(name, args.threads, args.repeats, not args.no_compile)
+        result = bench_setting(
+            name,
+            args.threads,
+            args.repeats,
+            not args.no_compile,
+            args.rollout_scope,
+            not args.no_bf16,
+            args.agreement_states,
+        )
         _print(result)
         results.append(result)
     if args.json is not None:

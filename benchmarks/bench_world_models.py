@@ -168,17 +168,17 @@ def main(argv: list[str] | None = None) -> None:
         "dense factored": lambda: model.module(agent, objects, action),
     }
     compile_s = None
-    if not args.no_compile:
-        compiled = torch.compile(model.module, dynamic=False)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            compiled(agent, objects, action)
-        compile_s = time.perf_counter() - t0
-        variants["dense factored + compile"] = lambda: compiled(agent, objects, action)
-
     # As in the planner, the dense model runs inside ``prepared()``: its folded
     # inference weights are computed once, not at every step.
     with torch.no_grad(), model.module.prepared():
+        if not args.no_compile:
+            compiled = torch.compile(model.module, dynamic=False)
+            t0 = time.perf_counter()
+            compiled(agent, objects, action)
+            compile_s = time.perf_counter() - t0
+            variants["dense factored + compile"] = lambda: compiled(
+                agent, objects, action
+            )
         ref = variants["dense factored"]()
         for name, fn in variants.items():
             out = fn()

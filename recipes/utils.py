@@ -52,6 +52,7 @@ PLANNER_KEYS = (
     "population_decay",
     "noise_normalization",
     "compile",
+    "matmul_dtype",
 )
 
 
@@ -123,6 +124,12 @@ def validate_planner(cfg: Mapping) -> None:
     )
     for key in ("keep_elites", "shift_elites", "use_mean_actions"):
         check(isinstance(cfg[key], bool), f"planner.{key}", cfg[key], "true or false")
+    check(
+        cfg["matmul_dtype"] in ("float32", "bfloat16"),
+        "planner.matmul_dtype",
+        cfg["matmul_dtype"],
+        "'float32' or 'bfloat16'",
+    )
 
 
 def validate_common(cfg: DictConfig) -> None:

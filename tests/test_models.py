@@ -636,3 +636,32 @@ def test_compiled_gnn_with_prepared_weights_matches_eager():
                 got = compiled(agent, objects, static, action)
             for a, b in zip(got, ref, strict=True):
                 torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_bfloat16_matmuls_stay_close_to_float32(rounds):
+    """prepared(matmul_dtype=bfloat16) rounds the hidden GEMMs only: ~0.4 % error."""
+    torch.manual_seed(0)
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=32, message_passing_rounds=rounds)
+    _randomise(model)
+    net = model.module
+    agent, objects, static, action = _state(16, 4, model)
+    with torch.no_grad():
+        with net.prepared():
+            ref = net(agent, objects, static, action)
+        with net.prepared(matmul_dtype=torch.bfloat16):
+            low = net(agent, objects, static, action)
+            assert net._prepared_weights["members"][0]["rounds"][0]["w_m"].dtype == torch.bfloat16
+            with net.prepared():  # an inner block keeps the outer precision
+                assert torch.equal(net(agent, objects, static, action)[1], low[1])
+            with pytest.raises(ValueError, match="nested"):
+                with net.prepared(matmul_dtype=torch.float16):
+                    pass
+    for r, lo, inp in zip(ref, low, (agent, objects), strict=True):
+        assert lo.dtype == torch.float32
+        delta = (r - inp).abs().mean()
+        err = (lo - r).abs().mean()
+        assert 0 < err < 0.02 * delta
+    with pytest.raises(ValueError, match="floating"):
+        with net.prepared(matmul_dtype=torch.int8):
+            pass

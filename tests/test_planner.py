@@ -634,6 +634,47 @@ def test_gnn_model_env_fast_path_matches_rollout(monkeypatch):
         assert stepwise._compiled_step is not None
 
 
+def test_matmul_dtype_option():
+    from ceeus_torchrl.envs import ObjectCentricModelEnv
+    from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
+    from ceeus_torchrl.models import GNNEnsemble
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward
+
+    torch.manual_seed(0)
+    model = GNNEnsemble(agent_dim=10, object_dim=12, action_dim=4, hidden=16, ensemble_size=3)
+    env = ObjectCentricModelEnv(
+        WorldModelWrapper(model, EnsembleDisagreementReward()),
+        state_spec=_object_spec(),
+        action_spec=Bounded(-1.0, 1.0, (4,)),
+    )
+    real = _object_spec().rand()
+    kwargs = {"planning_horizon": 5, "num_samples": 12, "num_elites": 4, "seed": 0}
+    default = ICEMPlanner(env, **kwargs)(real.clone())["action"]
+    same = ICEMPlanner(env, **kwargs, matmul_dtype="float32")(real.clone())["action"]
+    assert torch.equal(default, same)
+    low = ICEMPlanner(env, **kwargs, matmul_dtype=torch.bfloat16)
+    assert low.matmul_dtype is torch.bfloat16
+    action = low(real.clone())["action"]
+    assert torch.isfinite(action).all() and action.abs().max() <= 1.0
+    with pytest.raises(ValueError, match="matmul_dtype must be one of"):
+        ICEMPlanner(env, **kwargs, matmul_dtype="int8")
+    # Models without reduced-precision inference are refused up front.
+    transition = TensorDictModule(
+        _LinearMembers((1.0, -3.0)),
+        [AGENT_OBS, OBJECTS_OBS, ACTION],
+        [AGENT_OBS, OBJECTS_OBS],
+    )
+    plain = ObjectCentricModelEnv(
+        WorldModelWrapper(transition, TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])),
+        state_spec=_object_spec(),
+        action_spec=Bounded(-1.0, 1.0, (4,)),
+    )
+    with pytest.raises(ValueError, match="reduced-precision"):
+        ICEMPlanner(plain, **kwargs, matmul_dtype="bfloat16")
+    with pytest.raises(ValueError, match="prepared"):
+        ICEMPlanner(FastPointMassEnv(), **kwargs, matmul_dtype="bfloat16")
+
+
 class _LinearMembers(torch.nn.Module):
     """Member m moves the agent by ``gain[m] * action``; objects stay."""
 

@@ -211,3 +211,15 @@ def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+@pytest.mark.slow
+def test_free_play_with_compiled_bfloat16_planner(tmp_path: Path):
+    """planner.compile=true with bf16 GEMMs runs through the Collector as users start it."""
+    run = tmp_path / "run"
+    free_play(run, "playground", "env.iterations=1", "planner.compile=true",
+              "planner.matmul_dtype=bfloat16")
+    assert (run / "checkpoints" / "model_latest.pt").is_file()
+    bad = run_recipe("cee_us.py", "env=playground", "budget=smoke", "planner.matmul_dtype=fp8",
+                     f"output_dir={tmp_path / 'bad'}", check=False)
+    assert bad.returncode != 0 and "planner.matmul_dtype" in bad.stderr + bad.stdout

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
 
@@ -245,7 +246,9 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
                 return
 
     @contextmanager
-    def prepared(self) -> Iterator[ObjectCentricModelEnv]:
+    def prepared(
+        self, matmul_dtype: torch.dtype | None = None
+    ) -> Iterator[ObjectCentricModelEnv]:
         """Let the models precompute their inference weights for a block of calls.
 
         Enters the ``prepared()`` context of the transition and reward
@@ -253,14 +256,30 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
         folds the GNN's weights once instead of at every model step). The
         planner enters it once per planning call; :meth:`imagine` enters it
         too (nesting is free). Results are unchanged.
+
+        Args:
+            matmul_dtype: passed to the modules whose ``prepared()`` takes it
+                (reduced-precision GEMMs, e.g. ``torch.bfloat16``); a
+                ``ValueError`` when none does.
         """
+        kwargs = {} if matmul_dtype is None else {"matmul_dtype": matmul_dtype}
+        taken = False
         with ExitStack() as stack:
             for op in (self.transition_model, self.reward_model):
                 for obj in (op, getattr(op, "module", None)):
                     fn = getattr(obj, "prepared", None)
                     if callable(fn):
-                        stack.enter_context(fn())
+                        if kwargs and "matmul_dtype" in inspect.signature(fn).parameters:
+                            stack.enter_context(fn(**kwargs))
+                            taken = True
+                        else:
+                            stack.enter_context(fn())
                         break
+            if kwargs and not taken:
+                raise ValueError(
+                    f"matmul_dtype={matmul_dtype}: neither the transition nor the reward "
+                    "model supports reduced-precision inference (GNNEnsemble does)"
+                )
             yield self
 
     @staticmethod

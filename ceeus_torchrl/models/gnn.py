@@ -12,7 +12,7 @@ from torch import nn
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
 from ceeus_torchrl.models._base import EnsembleDynamicsNet, transition_in_keys
-from ceeus_torchrl.models.layers import EnsembleMLP, add_bias_bmm
+from ceeus_torchrl.models.layers import EnsembleMLP, MemberParams, add_bias_bmm
 
 __all__ = ["ENV_DIMS", "GNNEnsemble", "GNNEnsembleNet", "off_diagonal"]
 
@@ -138,68 +138,82 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         )
         # Inference weights cached by :meth:`prepared` (with the parameter
         # versions they were computed from), else None.
-        self._prepared_weights: list[dict[str, Any]] | None = None
+        self._prepared_weights: dict[str, Any] | None = None
         self._prepared_versions: tuple[int, ...] | None = None
         self._prepared_depth = 0
-        self._neighbour_indices: dict[tuple[int, str], torch.Tensor] = {}
+        self._prepared_dtype: torch.dtype | None = None
 
     # ------------------------------------------------------- inference weights
     def _param_versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self.parameters())
 
     @torch.no_grad()
-    def _inference_weights(self) -> list[dict[str, Any]]:
-        """Per-round weights of the inference kernels (folded, contiguous).
+    def _inference_weights(self, matmul_dtype: torch.dtype | None = None) -> dict[str, Any]:
+        """Weights of the inference kernels (folded, contiguous).
 
-        Round ``r``: ``w_uv`` ``[E, f, 2w]`` (the source and target blocks of
-        the first edge layer side by side: ``U | V`` in one GEMM), ``w_k`` and
-        ``b_k`` (its context block and bias); the node MLP's first layer as
-        ``w_x`` (node block), ``w_c`` (context block), ``w_m`` (the folded
-        message block ``W_3 W_Nm``), ``b`` (its bias) and ``b_m`` (its bias
-        plus the folded ``b_3 W_Nm``, used when there are messages). The last
-        entry also holds the global MLP's ``g_w_c``, ``g_w_m``, ``g_b``,
-        ``g_b_m`` (folded with the last round's edge MLP).
+        ``"members"``: entry ``i`` holds member ``i``'s plain 2-D tensors per
+        message-passing round (``"rounds"``): ``w_in`` ``[f, 2w + w_n]`` (the
+        source and target blocks of the first edge layer and the node block
+        of the node MLP's first layer side by side: ``U | V | X`` in one
+        GEMM), ``w_ctx`` ``[d_ctx, w + w_n]`` (their context blocks),
+        ``b_k`` (the first edge layer's bias), ``w_m`` (the folded message
+        block ``W_3 W_Nm``), ``b`` (the node layer's bias) and ``b_m`` (its
+        bias plus the folded ``b_3 W_Nm``, used when there are messages),
+        ``edge`` / ``node`` (the MLPs' :meth:`EnsembleMLP.member_params`).
+        ``"global"``: the global MLP's first layer for all members at once
+        (``[E, ...]``): ``w_c``, ``w_m`` (folded with the last round's edge
+        MLP), ``b``, ``b_m``. With ``matmul_dtype`` the edge and node MLPs'
+        hidden-to-hidden weights (their middle layers and the folded message
+        block, about 80 % of the FLOPs) are cast to it; the input and output
+        layers, the global MLP, biases and LayerNorms keep the model's dtype.
         """
-        out: list[dict[str, Any]] = []
         cd = self.context_dim
-        e = self.ensemble_size
+        rounds: list[dict[str, torch.Tensor]] = []
         for edge, node in zip(self.edge_mlps, self.node_mlps, strict=True):
             w1 = edge.first.weight
             f = (w1.shape[1] - cd) // 2
             wn = node.first.weight
             w_msg = wn[:, f + cd :]
-            entry = {
-                "w_uv": torch.cat((w1[:, :f], w1[:, f : 2 * f]), dim=-1),
-                "w_k": w1[:, 2 * f :].contiguous(),
-                "b_k": edge.first.bias.unsqueeze(1),
-                "w_x": wn[:, :f].contiguous(),
-                "w_c": wn[:, f : f + cd].contiguous(),
-                "w_m": torch.bmm(edge.last.weight, w_msg),
-                "b": node.first.bias.unsqueeze(1),
-                "b_m": torch.baddbmm(
-                    node.first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), w_msg
-                ),
-                "edge_members": [edge.member_params(i) for i in range(e)],
-                "node_members": [node.member_params(i) for i in range(e)],
-            }
-            out.append(entry)
+            rounds.append(
+                {
+                    "w_in": torch.cat((w1[:, :f], w1[:, f : 2 * f], wn[:, :f]), dim=-1),
+                    "w_ctx": torch.cat((w1[:, 2 * f :], wn[:, f : f + cd]), dim=-1),
+                    "b_k": edge.first.bias,
+                    "w_m": _cast(torch.bmm(edge.last.weight, w_msg), matmul_dtype),
+                    "b": node.first.bias,
+                    "b_m": torch.baddbmm(
+                        node.first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), w_msg
+                    ).squeeze(1),
+                }
+            )
+        members = []
+        for i in range(self.ensemble_size):
+            member_rounds = []
+            for r, (edge, node) in enumerate(
+                zip(self.edge_mlps, self.node_mlps, strict=True)
+            ):
+                entry: dict[str, Any] = {k: v[i] for k, v in rounds[r].items()}
+                entry["edge"] = _member_params(edge, i, matmul_dtype)
+                entry["node"] = _member_params(node, i, matmul_dtype)
+                member_rounds.append(entry)
+            members.append({"rounds": member_rounds})
         edge = self.edge_mlps[-1]
         first = self.global_mlp.first
         g_msg = first.weight[:, cd:]
-        out[-1].update(
-            {
-                "g_w_c": first.weight[:, :cd].contiguous(),
-                "g_w_m": torch.bmm(edge.last.weight, g_msg),
-                "g_b": first.bias.unsqueeze(1),
-                "g_b_m": torch.baddbmm(
-                    first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), g_msg
-                ),
-            }
-        )
-        return out
+        glob = {
+            "w_c": first.weight[:, :cd].contiguous(),
+            "w_m": torch.bmm(edge.last.weight, g_msg),
+            "b": first.bias.unsqueeze(1),
+            "b_m": torch.baddbmm(
+                first.bias.unsqueeze(1), edge.last.bias.unsqueeze(1), g_msg
+            ),
+        }
+        return {"members": members, "global": glob}
 
     @contextmanager
-    def prepared(self) -> Iterator[GNNEnsembleNet]:
+    def prepared(
+        self, matmul_dtype: torch.dtype | None = None
+    ) -> Iterator[GNNEnsembleNet]:
         """Compute the folded inference weights once for a block of forward calls.
 
         Inside the block, every forward pass without autograd (``torch.no_grad``
@@ -210,7 +224,16 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         The cache is keyed on the parameters' version counters, so an
         in-place update (an optimiser step, ``load_state_dict``) inside the
         block triggers a recomputation; forward passes with autograd never
-        use it. Nesting is allowed.
+        use it. Nesting is allowed (inner blocks reuse the outer weights).
+
+        Args:
+            matmul_dtype: ``None`` (the model's own precision) or a lower
+                precision for the hidden-to-hidden GEMMs, e.g.
+                ``torch.bfloat16`` (AMX on recent Intel CPUs, tensor cores on
+                GPUs). Not the paper's: results change at bfloat16 rounding
+                (about 0.4 % relative per GEMM). Pays off under
+                ``torch.compile``, where the casts fuse into the neighbouring
+                kernels; eager it adds cast passes.
 
         Examples:
             >>> import torch
@@ -220,11 +243,19 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
             >>> x.shape
             torch.Size([3, 5, 2, 6])
         """
+        if matmul_dtype is not None and not matmul_dtype.is_floating_point:
+            raise ValueError(f"matmul_dtype must be a floating dtype, got {matmul_dtype}")
         if self._prepared_depth == 0:
             # Computed on entry, so that compiled code (which cannot check the
             # versions) finds them too.
-            self._prepared_weights = self._inference_weights()
+            self._prepared_dtype = matmul_dtype
+            self._prepared_weights = self._inference_weights(matmul_dtype)
             self._prepared_versions = self._param_versions()
+        elif matmul_dtype is not None and matmul_dtype != self._prepared_dtype:
+            raise ValueError(
+                f"prepared(matmul_dtype={matmul_dtype}) nested inside a block prepared "
+                f"with matmul_dtype={self._prepared_dtype}"
+            )
         self._prepared_depth += 1
         try:
             yield self
@@ -233,13 +264,14 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
             if self._prepared_depth == 0:
                 self._prepared_weights = None
                 self._prepared_versions = None
+                self._prepared_dtype = None
 
-    def _current_inference_weights(self) -> list[dict[str, Any]]:
+    def _current_inference_weights(self) -> dict[str, Any]:
         if self._prepared_depth == 0:
             return self._inference_weights()
         versions = self._param_versions()
         if self._prepared_weights is None or versions != self._prepared_versions:
-            self._prepared_weights = self._inference_weights()
+            self._prepared_weights = self._inference_weights(self._prepared_dtype)
             self._prepared_versions = versions
         return self._prepared_weights
 
@@ -306,9 +338,11 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         h = x if s is None else torch.cat([x, s], dim=-1)
         if not torch.is_grad_enabled():
             if not torch.compiler.is_compiling():
-                return self._core_inference(c, h)
+                return self._core_inference(c, h, self._current_inference_weights())
             if self._prepared_weights is not None:
-                return self._core_compiled_prepared(c, h, self._prepared_weights)
+                # Compiled code cannot check the version counters: it reads the
+                # weights :meth:`prepared` computed on entry.
+                return self._core_inference(c, h, self._prepared_weights)
         n = h.shape[-2]
         hbar = None
         edge = self.edge_mlps[0]
@@ -318,136 +352,103 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         return self._global_update(edge, c, hbar), h
 
     # -------------------------------------------------- inference (no autograd)
-    def _core_compiled_prepared(
-        self, c: torch.Tensor, h: torch.Tensor, weights: list[dict[str, Any]]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The batched formulation on the weights of :meth:`prepared` (``torch.compile``).
-
-        Inside a compiled rollout the folded weights are then inputs of the
-        graph instead of two extra GEMMs per model step.
-        """
-        e, m, n, _ = h.shape
-        hbar = None
-        for p, edge, node in zip(weights, self.edge_mlps, self.node_mlps, strict=True):
-            f = h.shape[-1]
-            w = edge.first.out_features
-            flat = h.reshape(e, m * n, f)
-            if n > 1:
-                uv = torch.bmm(flat, p["w_uv"])
-                k = add_bias_bmm(p["b_k"], c, p["w_k"])
-                pre = (uv[..., :w].view(e, m, n, 1, w) + k.view(e, m, 1, 1, w)) + uv[
-                    ..., w:
-                ].view(e, m, 1, n, w)
-                hbar = edge.hidden_from_preactivation(off_diagonal(pre)).mean(dim=-2)
-            else:
-                hbar = None
-            wn = node.first.out_features
-            bias = p["b"] if hbar is None else p["b_m"]
-            ctx = add_bias_bmm(bias, c, p["w_c"])
-            pre = torch.bmm(flat, p["w_x"]).view(e, m, n, wn) + ctx.view(e, m, 1, wn)
-            if hbar is not None:
-                msg = torch.bmm(hbar.reshape(e, m * n, -1), p["w_m"])
-                pre = pre + msg.view(e, m, n, wn)
-            h = node.last(node.hidden_from_preactivation(pre))
-        p = weights[-1]
-        if hbar is None:
-            pre = add_bias_bmm(p["g_b"], c, p["g_w_c"])
-        else:
-            pre = add_bias_bmm(p["g_b_m"], c, p["g_w_c"])
-            pre = pre + torch.bmm(hbar.mean(dim=-2), p["g_w_m"])
-        mlp = self.global_mlp
-        return mlp.last(mlp.hidden_from_preactivation(pre)), h
-
     def _core_inference(
-        self, c: torch.Tensor, h: torch.Tensor
+        self, c: torch.Tensor, h: torch.Tensor, weights: dict[str, Any]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`_core` without autograd, with per-member kernels (same maths).
+        """:meth:`_core` without autograd, one ensemble member after another (same maths).
 
-        The edge chain (the bulk of the work, ``N(N-1)`` rows per graph) runs
-        member by member: one member's ``[M N (N-1), w]`` edge tensor stays in
-        the CPU's L2 cache through the whole chain, every LayerNorm applies
-        its member's affine inside ATen's fused kernel, and every Linear is a
-        plain 2-D GEMM. The folded weights come from :meth:`prepared` when
-        inside that block. Eager CPU inference only; autograd and
-        ``torch.compile`` take the batched formulation.
+        Each member runs its edges and nodes before the next one starts, on
+        its own ``[M, ...]`` slice: its largest tensor, the
+        ``[M, N, N - 1, w]`` edge state (0.8 MB for 128 CONSTRUCTION graphs),
+        stays in the CPU's L2 cache from the pre-activation through the
+        middle GEMM to the mean over neighbours, every LayerNorm applies its
+        member's affine inside one fused kernel, and every Linear is a plain
+        2-D GEMM. The same code runs eager and under ``torch.compile``, where
+        each stage between two GEMMs fuses into one loop (a CONSTRUCTION
+        model step at P = 128: 5.2-5.6 ms against 7.5-8.8 ms for the batched
+        ``[E, ...]`` formulation compiled, 1 thread). The small global MLP
+        runs batched over members. ``weights`` come from
+        :meth:`_inference_weights`. Autograd takes the batched formulation.
         """
-        weights = self._current_inference_weights()
-        n = h.shape[-2]
-        hbar = None
-        for p, edge, node in zip(weights, self.edge_mlps, self.node_mlps, strict=True):
-            hbar = self._member_messages(edge, p, h, c) if n > 1 else None
-            h = self._member_node_update(node, p, h, c, hbar)
-        p = weights[-1]
-        if hbar is None:
-            pre = torch.baddbmm(p["g_b"], c, p["g_w_c"])
+        outs = [
+            self._member_core(member, p, c[member], h[member])
+            for member, p in enumerate(weights["members"])
+        ]
+        x = torch.stack([x for x, _ in outs])
+        # The global MLP is small: all members in one batched GEMM per layer.
+        p = weights["global"]
+        if outs[0][1] is None:
+            pre = add_bias_bmm(p["b"], c, p["w_c"])
         else:
-            pre = torch.baddbmm(p["g_b_m"], hbar.mean(dim=-2), p["g_w_m"])
-            pre = torch.baddbmm(pre, c, p["g_w_c"])
+            hbar = torch.stack([hbar.mean(dim=1) for _, hbar in outs])
+            pre = add_bias_bmm(p["b_m"], hbar, p["w_m"]) + torch.bmm(c, p["w_c"])
         mlp = self.global_mlp
-        return mlp.last(mlp.hidden_from_preactivation(pre)), h
+        return mlp.last(mlp.hidden_from_preactivation(pre)), x
 
-    def _member_messages(
+    def _member_core(
         self,
-        edge: EnsembleMLP,
-        p: dict[str, Any],
-        h: torch.Tensor,
+        member: int,
+        weights: dict[str, Any],
         c: torch.Tensor,
-    ) -> torch.Tensor:
-        """Mean over ``j != i`` of the last hidden edge state, ``[E, M, N, w]``."""
-        e, m, n, f = h.shape
-        w = edge.first.out_features
-        uv = torch.bmm(h.reshape(e, m * n, f), p["w_uv"])
-        k = torch.baddbmm(p["b_k"], c, p["w_k"])
-        uk = uv[..., :w].view(e, m, n, 1, w) + k.view(e, m, 1, 1, w)
-        v = uv[..., w:].view(e, m, n, w)
-        col = self._neighbour_index(n, h.device)
-        out = torch.empty(e, m, n, w, dtype=h.dtype, device=h.device)
-        for member in range(e):
-            # V_j gathered in off-diagonal order [M, N (N-1), w], then + U_i + K.
-            pre = torch.index_select(v[member], 1, col)
-            pre.view(m, n, n - 1, w).add_(uk[member])
-            pre = pre.view(-1, w)
-            hid = edge.member_hidden_from_preactivation(
-                member, pre, p["edge_members"][member]
-            )
-            torch.mean(hid.reshape(m, n, n - 1, w), dim=2, out=out[member])
-        return out
-
-    def _neighbour_index(self, n: int, device: torch.device) -> torch.Tensor:
-        """``j`` of the off-diagonal pairs ``(i, j)``, row-major (as :func:`off_diagonal`)."""
-        key = (n, str(device))
-        index = self._neighbour_indices.get(key)
-        if index is None:
-            i, j = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
-            index = j[i != j].to(device)
-            self._neighbour_indices[key] = index
-        return index
-
-    def _member_node_update(
-        self,
-        node: EnsembleMLP,
-        p: dict[str, Any],
         h: torch.Tensor,
-        c: torch.Tensor,
-        hbar: torch.Tensor | None,
-    ) -> torch.Tensor:
-        e, m, n, f = h.shape
-        w = node.first.out_features
-        # Out-of-place GEMMs throughout (FlopCounterMode does not see in-place ones).
-        if hbar is None:
-            pre = torch.baddbmm(p["b"], h.reshape(e, m * n, f), p["w_x"])
-        else:
-            pre = torch.baddbmm(p["b_m"], hbar.view(e, m * n, -1), p["w_m"])
-            pre = torch.baddbmm(pre, h.reshape(e, m * n, f), p["w_x"])
-        pre.view(e, m, n, w).add_(torch.bmm(c, p["w_c"]).view(e, m, 1, w))
-        out = torch.empty(
-            e, m * n, node.last.out_features, dtype=h.dtype, device=h.device
-        )
-        for member in range(e):
-            params = p["node_members"][member]
-            hid = node.member_hidden_from_preactivation(member, pre[member], params)
-            node.member_output(member, hid, out[member], params)
-        return out.view(e, m, n, -1)
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One member's edges and nodes: context ``[M, d_ctx]``, nodes ``[M, N, f]``.
+
+        Returns the node deltas ``[M, N, d_obj]`` and the last round's mean
+        hidden edge state per node ``[M, N, w]`` (``None`` for ``N = 1``).
+        """
+        m, n, _ = h.shape
+        hbar = None
+        for p, edge, node in zip(
+            weights["rounds"], self.edge_mlps, self.node_mlps, strict=True
+        ):
+            w = edge.first.out_features
+            xin = EnsembleMLP.member_linear((p["w_in"], None), h)  # U | V | X
+            ctx = torch.mm(c, p["w_ctx"])  # K | node context
+            node_pre = xin[..., 2 * w :] + ctx[:, w:].unsqueeze(1)
+            if n > 1:
+                # pre_ij = U_i + K + V_j over the pairs j != i.
+                pre = _neighbours(xin[..., w : 2 * w])
+                pre.add_((xin[..., :w] + (ctx[:, :w] + p["b_k"]).unsqueeze(1)).unsqueeze(2))
+                hidden = edge.member_hidden_from_preactivation(member, pre, p["edge"])
+                hbar = hidden.mean(dim=2)
+                msg = EnsembleMLP.member_linear((p["w_m"], p["b_m"]), hbar)
+                node_pre = node_pre + msg
+            else:
+                node_pre = node_pre + p["b"]
+            hidden = node.member_hidden_from_preactivation(member, node_pre, p["node"])
+            h = node.member_output(member, hidden, p["node"])
+        return h, hbar
+
+
+def _cast(t: torch.Tensor, dtype: torch.dtype | None) -> torch.Tensor:
+    return t if dtype is None else t.to(dtype)
+
+
+def _member_params(
+    mlp: EnsembleMLP, member: int, matmul_dtype: torch.dtype | None
+) -> MemberParams:
+    """:meth:`EnsembleMLP.member_params`, middle layers cast to ``matmul_dtype``."""
+    linears, norms = mlp.member_params(member)
+    if matmul_dtype is not None:
+        linears = [
+            (_cast(w, matmul_dtype), b) if 0 < i < len(linears) - 1 else (w, b)
+            for i, (w, b) in enumerate(linears)
+        ]
+    return linears, norms
+
+
+def _neighbours(v: torch.Tensor) -> torch.Tensor:
+    """``[M, N, w]`` -> ``[M, N, N - 1, w]``: row ``i`` holds ``v_j`` for ``j != i``, increasing ``j``.
+
+    Neighbour ``k`` of node ``i`` is ``j = k + (k >= i)``: a choice between
+    two shifted slices, with no index arithmetic that would keep a compiled
+    kernel from vectorising (same order as :func:`off_diagonal`).
+    """
+    n = v.shape[-2]
+    k = torch.arange(n - 1, device=v.device)
+    upper = (k.unsqueeze(0) >= torch.arange(n, device=v.device).unsqueeze(1)).unsqueeze(-1)
+    return torch.where(upper, v[:, 1:].unsqueeze(1), v[:, :-1].unsqueeze(1))
 
 
 class GNNEnsemble(TensorDictModule):

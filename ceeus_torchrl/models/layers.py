@@ -284,38 +284,48 @@ class EnsembleMLP(nn.Module):
         return linears, norms
 
     @staticmethod
-    def _member_linear(
-        layer: tuple[torch.Tensor, torch.Tensor | None],
-        x: torch.Tensor,
-        out: torch.Tensor | None = None,
+    def member_linear(
+        layer: tuple[torch.Tensor, torch.Tensor | None], x: torch.Tensor
     ) -> torch.Tensor:
+        """One member's Linear ``(weight [in, out], bias)`` on ``x`` ``[..., in]`` (one 2-D GEMM).
+
+        Eager, the bias goes into ``addmm``. Compiled, the bias is added to the
+        GEMM's output after it is viewed back to ``x``'s leading shape: inductor
+        then fuses the add into the consumer (a LayerNorm) rather than rewriting
+        it to ``addmm``, which first copies the bias over the whole output.
+        A weight in a lower precision than ``x`` (e.g. bfloat16) runs the GEMM
+        in that precision and returns ``x``'s dtype; compiled, both casts fuse
+        into the neighbouring kernels.
+        """
         weight, bias = layer
+        rows = x.reshape(-1, x.shape[-1])
+        shape = (*x.shape[:-1], weight.shape[-1])
+        if weight.dtype != rows.dtype:
+            out = torch.mm(rows.to(weight.dtype), weight).to(x.dtype).view(shape)
+            return out if bias is None else out + bias
         if bias is None:
-            return torch.mm(x, weight, out=out)
-        return torch.addmm(bias, x, weight, out=out)
+            return torch.mm(rows, weight).view(shape)
+        if torch.compiler.is_compiling():
+            return torch.mm(rows, weight).view(shape) + bias
+        return torch.addmm(bias, rows, weight).view(shape)
 
     def member_output(
-        self,
-        member: int,
-        hidden: torch.Tensor,
-        out: torch.Tensor | None = None,
-        params: MemberParams | None = None,
+        self, member: int, hidden: torch.Tensor, params: MemberParams | None = None
     ) -> torch.Tensor:
-        """The output layer of member ``member`` on a 2-D ``[rows, hidden]`` (one GEMM).
+        """The output layer of member ``member`` on ``hidden`` ``[..., hidden]``.
 
-        ``out`` (optional, ``[rows, out]``) receives the result; ``params``
-        is :meth:`member_params` (computed here when omitted).
+        ``params`` is :meth:`member_params` (computed here when omitted).
         """
         linears = (params or self.member_params(member))[0]
-        return self._member_linear(linears[-1], hidden, out)
+        return self.member_linear(linears[-1], hidden)
 
     def member_hidden_from_preactivation(
         self, member: int, pre: torch.Tensor, params: MemberParams | None = None
     ) -> torch.Tensor:
-        """:meth:`hidden_from_preactivation` of one member on a 2-D ``[rows, hidden]`` input.
+        """:meth:`hidden_from_preactivation` of one member on ``pre`` ``[..., hidden]``.
 
         The inference kernel of the dense GNN (no autograd): each LayerNorm
-        takes member ``member``'s affine directly (one fused ATen kernel, no
+        takes member ``member``'s affine directly (one fused kernel, no
         separate ``addcmul``), the Linear layers are single 2-D GEMMs on
         contiguous member weights, and the activation runs in place. ``pre``
         must be a fresh intermediate the caller does not read again (it may
@@ -326,7 +336,7 @@ class EnsembleMLP(nn.Module):
         h = pre
         for i in range(self.num_layers):
             if i > 0:
-                h = self._member_linear(linears[i], h)
+                h = self.member_linear(linears[i], h)
             if norms:
                 gamma, beta, eps = norms[i]
                 h = torch.nn.functional.layer_norm(h, (h.shape[-1],), gamma, beta, eps)

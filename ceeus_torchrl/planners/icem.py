@@ -78,6 +78,21 @@ _TASK_SETTINGS_ORIGINAL: dict[str, dict[str, Any]] = {
 }
 
 
+_MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+
+
+def _matmul_dtype(value: torch.dtype | str | None) -> torch.dtype | None:
+    """``None`` for the model's own float32 GEMMs, else the reduced dtype."""
+    if value is None:
+        return None
+    name = str(value).removeprefix("torch.")
+    if name not in _MATMUL_DTYPES:
+        raise ValueError(
+            f"ICEMPlanner: matmul_dtype must be one of {sorted(_MATMUL_DTYPES)}, got {value!r}"
+        )
+    return _MATMUL_DTYPES[name]
+
+
 def icem_settings(task: str, profile: Profile = "paper") -> dict[str, Any]:
     """Controller keyword arguments of one CEE-US phase or task.
 
@@ -170,20 +185,20 @@ class ICEMPlanner(MPCPlannerBase):
     are counted in :attr:`nan_cost_count` and logged (a ``RuntimeWarning``
     the first time).
 
-    ``compile``: the fast-path rollout (model steps, rewards and the cost
-    reduction) is wrapped in ``torch.compile``. The default (``None``) compiles
-    only on CUDA, where planning is launch-bound. On CPU compiling pays off in
-    long runs only: with the CONSTRUCTION GNN one planning call went from
-    1.1-1.4 s eager to 0.7-0.77 s compiled (1 thread, medians on a shared
-    2-core machine), but the first call
-    compiled for 2-4 minutes on a loaded 2-core machine (about 20 s once
-    inductor's on-disk cache holds it), since the whole H-step loop is
-    unrolled (``compile_scope="rollout"``, the fastest). ``compile_scope="step"``
-    compiles one model step and loops in Python: 9-12 s to compile, about
-    20 % slower per call; it calls ``env.transition_model`` /
-    ``env.reward_model`` directly (``ObjectCentricModelEnv``). A dict is
-    passed to ``torch.compile`` as keyword arguments (e.g.
-    ``{"mode": "reduce-overhead"}`` for CUDA graphs, with the rollout scope).
+    ``compile``: the fast-path rollout is wrapped in ``torch.compile``. The
+    default (``None``) compiles only on CUDA, where planning is launch-bound.
+    On CPU compiling pays off after a few dozen calls: with the CONSTRUCTION
+    GNN one planning call went from 1.0 s eager to 0.53-0.56 s compiled (1
+    thread, medians on a shared 2-core machine; ``benchmarks/bench_planner.py``),
+    and the first call compiles for about 20-30 s (a few seconds once
+    inductor's on-disk cache holds it). ``compile_scope="step"`` compiles one
+    imagined step (model and reward) and loops over the horizon in Python; it
+    calls ``env.transition_model`` / ``env.reward_model`` directly
+    (``ObjectCentricModelEnv``) and is the default for such envs.
+    ``compile_scope="rollout"`` unrolls the whole H-step loop into one graph
+    (any fast-path env): with the per-member GNN kernels it is no faster, and
+    its first compile takes minutes. A dict is passed to ``torch.compile`` as
+    keyword arguments (e.g. ``{"mode": "reduce-overhead"}`` for CUDA graphs).
 
     Args:
         env: a batch-unlocked env (model env); the action spec gives the bounds.
@@ -229,7 +244,9 @@ class ICEMPlanner(MPCPlannerBase):
         seed: base seed of the planner's generators; ``None`` draws one from
             torch's global generator (so ``torch.manual_seed`` makes it reproducible).
         compile: see above; ``None`` = compile on CUDA only.
-        compile_scope: ``"rollout"`` (whole H-step rollout) or ``"step"`` (one model step).
+        compile_scope: ``"step"`` (one imagined step; the default with an
+            ``ObjectCentricModelEnv``) or ``"rollout"`` (the whole H-step
+            loop; the default otherwise).
         ensemble_reduction: how member costs are combined. ``"step"``
             (default, CONTRACT): the reward module's member-mean reward per
             step, reduced over time. ``"trajectory"`` (paper §B and the
@@ -241,6 +258,13 @@ class ICEMPlanner(MPCPlannerBase):
             for ``cost_along_trajectory="sum"`` and differ for ``"best"``.
         use_fast_path: ``None`` = use ``imagine`` when the env has it; ``False``
             forces ``env.rollout``; ``True`` requires ``imagine``.
+        matmul_dtype: ``"float32"`` (default, the paper's precision; ``None`` too) or
+            ``"bfloat16"``: the world model's hidden-to-hidden GEMMs run in
+            bfloat16 during planning (``env.prepared(matmul_dtype=...)``,
+            :meth:`GNNEnsembleNet.prepared`). A deviation from the paper and
+            the original; worth it with ``compile`` on hardware with fast
+            bfloat16 GEMMs (AMX, tensor cores). ``benchmarks/bench_planner.py``
+            times it and compares its plans with float32 ones.
 
     Examples:
         >>> import torch
@@ -303,9 +327,10 @@ class ICEMPlanner(MPCPlannerBase):
         action_key: NestedKey = "action",
         seed: int | None = None,
         compile: bool | Mapping[str, Any] | None = None,
-        compile_scope: Literal["rollout", "step"] = "rollout",
+        compile_scope: Literal["rollout", "step"] | None = None,
         ensemble_reduction: Literal["step", "trajectory"] = "step",
         use_fast_path: bool | None = None,
+        matmul_dtype: torch.dtype | str | None = "float32",
     ) -> None:
         super().__init__(env=env, action_key=action_key)
         if profile not in _PROFILES:
@@ -448,6 +473,9 @@ class ICEMPlanner(MPCPlannerBase):
             self._compile_kwargs = dict(compile) if isinstance(compile, Mapping) else {}
         self._compiled_rollout: Callable[..., torch.Tensor] | None = None
         self._compiled_step: Callable[..., Any] | None = None
+        if compile_scope is None:
+            models = all(hasattr(env, a) for a in ("transition_model", "reward_model"))
+            compile_scope = "step" if models else "rollout"
         if compile_scope not in ("rollout", "step"):
             raise ValueError(
                 f"ICEMPlanner: compile_scope must be 'rollout' or 'step', got {compile_scope!r}"
@@ -472,6 +500,17 @@ class ICEMPlanner(MPCPlannerBase):
                         f"ICEMPlanner: compile_scope='step' and ensemble_reduction='trajectory' "
                         f"need env.{attr} (ObjectCentricModelEnv)"
                     )
+
+        self.matmul_dtype = _matmul_dtype(matmul_dtype)
+        if self.matmul_dtype is not None:
+            prepared = getattr(env, "prepared", None)
+            if not callable(prepared):
+                raise ValueError(
+                    f"ICEMPlanner: matmul_dtype={matmul_dtype!r} needs an env with "
+                    "prepared(matmul_dtype=...) (ObjectCentricModelEnv)"
+                )
+            with prepared(matmul_dtype=self.matmul_dtype):  # fails early if unsupported
+                pass
 
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64).item())
@@ -797,7 +836,8 @@ class ICEMPlanner(MPCPlannerBase):
             return self._planning(tensordict)
         # The models' inference weights (e.g. the GNN's folded layers) are
         # computed once for the whole call instead of at every model step.
-        with prepared():
+        kwargs = {} if self.matmul_dtype is None else {"matmul_dtype": self.matmul_dtype}
+        with prepared(**kwargs):
             return self._planning(tensordict)
 
     def _planning(self, tensordict: TensorDictBase) -> torch.Tensor:

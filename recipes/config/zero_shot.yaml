@@ -24,6 +24,7 @@ planner:                # the options beyond Tables S3/S4 (the env / task groups
   population_decay: 1.0           # D22 (official iCEM decays the population)
   noise_normalization: original   # original | unit
   compile: null                   # null: torch.compile the imagined rollout on CUDA only
+  matmul_dtype: float32           # bfloat16: the world model's hidden GEMMs in bf16 while planning (not the paper's)
 output_dir: runs/zero_shot/${task.name}_${now:%Y%m%d-%H%M%S}
 
 hydra:
