@@ -636,6 +636,12 @@ def test_compiled_gnn_with_prepared_weights_matches_eager():
                 got = compiled(agent, objects, static, action)
             for a, b in zip(got, ref, strict=True):
                 torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+        # bfloat16 GEMMs: compiled and eager round alike.
+        with net.prepared(matmul_dtype=torch.bfloat16):
+            eager_low = net(agent, objects, static, action)
+            got = compiled(agent, objects, static, action)
+        for a, b in zip(got, eager_low, strict=True):
+            torch.testing.assert_close(a, b, atol=2e-2, rtol=2e-2)
 
 
 @pytest.mark.parametrize("rounds", [1, 2])
