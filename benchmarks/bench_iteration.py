@@ -10,6 +10,7 @@ the planner and world-model benchmarks do that.
 
     python benchmarks/bench_iteration.py --env playground --threads 1
     python benchmarks/bench_iteration.py --env construction --threads 2 --calls 10
+    python benchmarks/bench_iteration.py --env construction --compile   # planner.compile=true
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ def main() -> None:
     parser.add_argument("--env", choices=sorted(ITERATIONS), default="playground")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--calls", type=int, default=20, help="planning calls to time")
+    parser.add_argument(
+        "--compile", action="store_true", help="compile the planner's imagined step"
+    )
     args = parser.parse_args()
     threads = set_threads(args.threads)
 
@@ -52,7 +56,9 @@ def main() -> None:
     model_env = ObjectCentricModelEnv.from_env(
         env, WorldModelWrapper(model, EnsembleDisagreementReward())
     )
-    planner = ICEMPlanner(model_env, **icem_settings(f"{args.env}_free_play"), seed=0)
+    planner = ICEMPlanner(
+        model_env, **icem_settings(f"{args.env}_free_play"), seed=0, compile=args.compile
+    )
 
     # Control loop: plan, then step the simulator, as the collector does.
     td = env.reset()
@@ -81,7 +87,10 @@ def main() -> None:
 
     last = ITERATIONS[args.env] - 1
     total_train = sum(gradient_steps(k) for k in range(last + 1)) * step
-    print(f"CEE-US free play, {args.env}, paper settings, torch threads = {threads}")
+    print(
+        f"CEE-US free play, {args.env}, paper settings, torch threads = {threads}, "
+        f"planner compile = {args.compile}"
+    )
     print(f"  planning call (P 128, H 30, 3 iterations, E 5): {plan * 1e3:8.1f} ms (median)")
     print(f"  simulator step (env.step):                      {sim * 1e3:8.2f} ms (median)")
     print(f"  gradient step (batch 125 x 5 members):          {step * 1e3:8.2f} ms")
