@@ -590,6 +590,26 @@ def test_compiled_matches_eager():
         torch.testing.assert_close(stepwise(td.clone())["action"], action)
 
 
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    def broken_compile(fn, **kwargs):
+        def compiled(*args):
+            raise RuntimeError("no C++ compiler")
+
+        return compiled
+
+    tiny = {"planning_horizon": 4, "num_samples": 8, "num_elites": 3, "iterations": 2}
+    eager = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=False)
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    planner = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=True)
+    td = start_td()
+    with pytest.warns(RuntimeWarning, match="no C.. compiler"):
+        action = planner(td.clone())["action"]
+    torch.testing.assert_close(action, eager(td.clone())["action"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once only
+        torch.testing.assert_close(planner(td.clone())["action"], eager(td.clone())["action"])
+
+
 # --------------------------------------------------------------------------
 # With the library's ObjectCentricModelEnv (ensemble imagination)
 def _object_spec(num_objects: int = 2):

@@ -24,7 +24,8 @@ def _compose(name: str, overrides: list[str]):
 
 
 def _expected_planner(phase: str) -> dict:
-    return {**PLANNER_DEFAULTS, **icem_settings(phase)}
+    # The recipes compile the planner by default (a speed setting, not the paper's).
+    return {**PLANNER_DEFAULTS, **icem_settings(phase), "compile": True}
 
 
 @pytest.mark.parametrize("env", ["playground", "construction"])

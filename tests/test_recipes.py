@@ -215,7 +215,7 @@ if __name__ == "__main__":
 
 @pytest.mark.slow
 def test_free_play_with_compiled_bfloat16_planner(tmp_path: Path):
-    """planner.compile=true with bf16 GEMMs runs through the Collector as users start it."""
+    """The compiled planner (smoke turns it off) with bf16 GEMMs runs through the Collector."""
     run = tmp_path / "run"
     free_play(run, "playground", "env.iterations=1", "planner.compile=true",
               "planner.matmul_dtype=bfloat16")

@@ -78,6 +78,41 @@ _TASK_SETTINGS_ORIGINAL: dict[str, dict[str, Any]] = {
 }
 
 
+class _CompiledOrEager:
+    """``torch.compile(fn)``, falling back to ``fn`` for good if compiling fails.
+
+    Compilation happens at the first call. An exception there (for example no
+    working C++ compiler for inductor on CPU) is reported once as a
+    ``RuntimeWarning`` and the call is run eagerly, which re-raises errors that
+    come from the inputs rather than from the compiler. After a successful
+    compiled call, exceptions propagate.
+    """
+
+    def __init__(self, fn: Callable[..., Any], kwargs: Mapping[str, Any]) -> None:
+        self._eager = fn
+        self._compiled = torch.compile(fn, **kwargs)
+        self._state: Literal["untried", "compiled", "eager"] = "untried"
+
+    def __call__(self, *args: Any) -> Any:
+        if self._state == "eager":
+            return self._eager(*args)
+        if self._state == "compiled":
+            return self._compiled(*args)
+        try:
+            out = self._compiled(*args)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back
+            warnings.warn(
+                f"ICEMPlanner: torch.compile failed, planning eagerly instead "
+                f"({type(exc).__name__}: {str(exc)[:300]})",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            self._state = "eager"
+            return self._eager(*args)
+        self._state = "compiled"
+        return out
+
+
 _MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 
 
@@ -199,6 +234,8 @@ class ICEMPlanner(MPCPlannerBase):
     (any fast-path env): with the per-member GNN kernels it is no faster, and
     its first compile takes minutes. A dict is passed to ``torch.compile`` as
     keyword arguments (e.g. ``{"mode": "reduce-overhead"}`` for CUDA graphs).
+    If compiling fails (e.g. no C++ compiler), the planner warns once and
+    plans eagerly.
 
     Args:
         env: a batch-unlocked env (model env); the action spec gives the bounds.
@@ -471,8 +508,8 @@ class ICEMPlanner(MPCPlannerBase):
         self._compile_kwargs: dict[str, Any] | None = None
         if compile:
             self._compile_kwargs = dict(compile) if isinstance(compile, Mapping) else {}
-        self._compiled_rollout: Callable[..., torch.Tensor] | None = None
-        self._compiled_step: Callable[..., Any] | None = None
+        self._compiled_rollout: _CompiledOrEager | None = None
+        self._compiled_step: _CompiledOrEager | None = None
         if compile_scope is None:
             models = all(hasattr(env, a) for a in ("transition_model", "reward_model"))
             compile_scope = "step" if models else "rollout"
@@ -736,14 +773,14 @@ class ICEMPlanner(MPCPlannerBase):
                 rollout = base_rollout
             elif self.compile_scope == "rollout":
                 if self._compiled_rollout is None:
-                    self._compiled_rollout = torch.compile(
-                        base_rollout, **self._compile_kwargs
+                    self._compiled_rollout = _CompiledOrEager(
+                        base_rollout, self._compile_kwargs
                     )
                 rollout = self._compiled_rollout
             else:
                 if self._compiled_step is None:
-                    self._compiled_step = torch.compile(
-                        self._model_step, **self._compile_kwargs
+                    self._compiled_step = _CompiledOrEager(
+                        self._model_step, self._compile_kwargs
                     )
                 rollout = self._own_rollout
 

@@ -5,6 +5,7 @@ env:
   episodes_per_iteration: 2
   iterations: 2
 planner:
+  compile: false        # a tiny demo: not worth the 20-30 s compile
   planning_horizon: 5
   num_samples: 16
   num_elites: 4
