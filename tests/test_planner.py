@@ -656,7 +656,6 @@ def test_gnn_model_env_fast_path_matches_rollout(monkeypatch):
 
 def test_matmul_dtype_option():
     from ceeus_torchrl.envs import ObjectCentricModelEnv
-    from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
     from ceeus_torchrl.models import GNNEnsemble
     from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
@@ -679,18 +678,8 @@ def test_matmul_dtype_option():
     with pytest.raises(ValueError, match="matmul_dtype must be one of"):
         ICEMPlanner(env, **kwargs, matmul_dtype="int8")
     # Models without reduced-precision inference are refused up front.
-    transition = TensorDictModule(
-        _LinearMembers((1.0, -3.0)),
-        [AGENT_OBS, OBJECTS_OBS, ACTION],
-        [AGENT_OBS, OBJECTS_OBS],
-    )
-    plain = ObjectCentricModelEnv(
-        WorldModelWrapper(transition, TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])),
-        state_spec=_object_spec(),
-        action_spec=Bounded(-1.0, 1.0, (4,)),
-    )
     with pytest.raises(ValueError, match="reduced-precision"):
-        ICEMPlanner(plain, **kwargs, matmul_dtype="bfloat16")
+        ICEMPlanner(_two_member_env(), **kwargs, matmul_dtype="bfloat16")
     with pytest.raises(ValueError, match="prepared"):
         ICEMPlanner(FastPointMassEnv(), **kwargs, matmul_dtype="bfloat16")
 
@@ -713,23 +702,28 @@ class _PerMemberHeight(torch.nn.Module):
         return agent[..., :1]  # [*B, E, 1], per member
 
 
-def test_ensemble_costs_are_member_means():
+def _two_member_env():
+    """Member 0 moves the agent by +action, member 1 by -3 x action; reward = height."""
     from ceeus_torchrl.envs import ObjectCentricModelEnv
     from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
 
-    # Member 0 says +action raises the reward, member 1 (3x stronger) says the
-    # opposite: the member mean favours negative actions.
     transition = TensorDictModule(
         _LinearMembers((1.0, -3.0)),
         [AGENT_OBS, OBJECTS_OBS, ACTION],
         [AGENT_OBS, OBJECTS_OBS],
     )
     reward = TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])
-    env = ObjectCentricModelEnv(
+    return ObjectCentricModelEnv(
         WorldModelWrapper(transition, reward),
         state_spec=_object_spec(),
         action_spec=Bounded(-1.0, 1.0, (4,)),
     )
+
+
+def test_ensemble_costs_are_member_means():
+    # Member 0 says +action raises the reward, member 1 (3x stronger) says the
+    # opposite: the member mean favours negative actions.
+    env = _two_member_env()
     assert env.ensemble_size == 2
     for fast in (True, False):
         planner = ICEMPlanner(
@@ -746,20 +740,7 @@ def test_ensemble_costs_are_member_means():
 
 @pytest.mark.parametrize("fast", [True, False])
 def test_ensemble_reduction_step_vs_trajectory(fast):
-    from ceeus_torchrl.envs import ObjectCentricModelEnv
-    from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
-
-    transition = TensorDictModule(
-        _LinearMembers((1.0, -3.0)),
-        [AGENT_OBS, OBJECTS_OBS, ACTION],
-        [AGENT_OBS, OBJECTS_OBS],
-    )
-    reward = TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])
-    env = ObjectCentricModelEnv(
-        WorldModelWrapper(transition, reward),
-        state_spec=_object_spec(),
-        action_spec=Bounded(-1.0, 1.0, (4,)),
-    )
+    env = _two_member_env()
     horizon = 4
     actions = torch.ones(1, 2, horizon, 4)
     actions[0, 1] = -1.0  # constant +1 and constant -1
