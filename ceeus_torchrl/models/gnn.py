@@ -33,16 +33,18 @@ _GNN_HIDDEN = {"playground": 64, "construction": 128}
 def off_diagonal(t: torch.Tensor) -> torch.Tensor:
     """Entries ``(i, j), j != i`` of a ``[..., N, N, F]`` square as ``[..., N, N - 1, F]``.
 
-    Row ``i`` holds the pairs whose first index is ``i``, in increasing ``j``.
-    Uses only reshapes and slices (no index gather): dropping the first
-    element of the flattened square leaves the diagonal at the end of every
-    row of length ``N + 1``.
+    Row ``i`` holds the pairs whose first index is ``i``, in increasing ``j``:
+    entry ``k`` is ``j = k + (k >= i)``, a choice between two shifted slices
+    of the row. There is no index gather or index arithmetic, so a compiled
+    kernel vectorises it, and a broadcast (expanded) square is read without
+    being materialised.
     """
-    *lead, n, n2, f = t.shape
+    *_, n, n2, _ = t.shape
     if n != n2:
         raise ValueError(f"expected a [..., N, N, F] square, got {tuple(t.shape)}")
-    flat = t.reshape(*lead, n * n, f)[..., 1:, :]
-    return flat.reshape(*lead, n - 1, n + 1, f)[..., :n, :].reshape(*lead, n, n - 1, f)
+    k = torch.arange(n - 1, device=t.device)
+    upper = (k.unsqueeze(0) >= torch.arange(n, device=t.device).unsqueeze(1)).unsqueeze(-1)
+    return torch.where(upper, t[..., 1:, :], t[..., :-1, :])
 
 
 class GNNEnsembleNet(EnsembleDynamicsNet):
@@ -189,10 +191,10 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         members = []
         for i in range(self.ensemble_size):
             member_rounds = []
-            for r, (edge, node) in enumerate(
-                zip(self.edge_mlps, self.node_mlps, strict=True)
+            for stacked, edge, node in zip(
+                rounds, self.edge_mlps, self.node_mlps, strict=True
             ):
-                entry: dict[str, Any] = {k: v[i] for k, v in rounds[r].items()}
+                entry: dict[str, Any] = {k: v[i] for k, v in stacked.items()}
                 entry["edge"] = _member_params(edge, i, matmul_dtype)
                 entry["node"] = _member_params(node, i, matmul_dtype)
                 member_rounds.append(entry)
@@ -408,7 +410,8 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
             node_pre = xin[..., 2 * w :] + ctx[:, w:].unsqueeze(1)
             if n > 1:
                 # pre_ij = U_i + K + V_j over the pairs j != i.
-                pre = _neighbours(xin[..., w : 2 * w])
+                v = xin[..., w : 2 * w]
+                pre = off_diagonal(v.unsqueeze(1).expand(m, n, n, w))
                 pre.add_((xin[..., :w] + (ctx[:, :w] + p["b_k"]).unsqueeze(1)).unsqueeze(2))
                 hidden = edge.member_hidden_from_preactivation(member, pre, p["edge"])
                 hbar = hidden.mean(dim=2)
@@ -436,19 +439,6 @@ def _member_params(
             for i, (w, b) in enumerate(linears)
         ]
     return linears, norms
-
-
-def _neighbours(v: torch.Tensor) -> torch.Tensor:
-    """``[M, N, w]`` -> ``[M, N, N - 1, w]``: row ``i`` holds ``v_j`` for ``j != i``, increasing ``j``.
-
-    Neighbour ``k`` of node ``i`` is ``j = k + (k >= i)``: a choice between
-    two shifted slices, with no index arithmetic that would keep a compiled
-    kernel from vectorising (same order as :func:`off_diagonal`).
-    """
-    n = v.shape[-2]
-    k = torch.arange(n - 1, device=v.device)
-    upper = (k.unsqueeze(0) >= torch.arange(n, device=v.device).unsqueeze(1)).unsqueeze(-1)
-    return torch.where(upper, v[:, 1:].unsqueeze(1), v[:, :-1].unsqueeze(1))
 
 
 class GNNEnsemble(TensorDictModule):
