@@ -185,36 +185,28 @@ def bench_setting(
     settings = {**icem_settings(setting["task"]), **BUDGET}
 
     planners: dict[str, Callable[[], Any]] = {}
-    icem_of: dict[int, ICEMPlanner] = {}
+    icem_planners: dict[str, ICEMPlanner] = {}
     first_call: dict[str, float] = {}
 
-    def make_icem(env_: ObjectCentricModelEnv, **kw: Any) -> Callable[[], Any]:
-        planner = ICEMPlanner(env_, **settings, seed=seed, **kw)
-        call = lambda: planner(real.clone())  # noqa: E731
-        icem_of[id(call)] = planner
-        return call
+    def add_icem(label: str, env_: ObjectCentricModelEnv, **kw: Any) -> None:
+        planner = icem_planners[label] = ICEMPlanner(env_, **settings, seed=seed, **kw)
+        planners[label] = lambda: planner(real.clone())
 
     if use_compile:
-        planners["icem compiled"] = make_icem(env, compile=True)
+        add_icem("icem compiled", env, compile=True)
         if bf16:
-            planners["icem compiled bf16"] = make_icem(
-                env, compile=True, matmul_dtype="bfloat16"
-            )
+            add_icem("icem compiled bf16", env, compile=True, matmul_dtype="bfloat16")
         if rollout_scope:
-            planners["icem compiled/rollout"] = make_icem(
-                env, compile=True, compile_scope="rollout"
-            )
-    planners["icem eager"] = make_icem(env, compile=False)
-    planners["icem env.rollout"] = make_icem(env, compile=False, use_fast_path=False)
+            add_icem("icem compiled/rollout", env, compile=True, compile_scope="rollout")
+    add_icem("icem eager", env, compile=False)
+    add_icem("icem env.rollout", env, compile=False, use_fast_path=False)
     cem = CEMPlanner(
         env, BUDGET["planning_horizon"], BUDGET["iterations"], BUDGET["num_samples"], 10
     )
     planners["torchrl CEMPlanner"] = lambda: cem(real.clone())
     scatter = _scatter_gnn(model, setting)
     if scatter is not None:
-        planners["icem scatter-GNN"] = make_icem(
-            _model_env(scatter, setting), compile=False
-        )
+        add_icem("icem scatter-GNN", _model_env(scatter, setting), compile=False)
 
     first_action: dict[str, torch.Tensor] = {}
     for label, call in planners.items():  # warm-up (and compile)
@@ -287,8 +279,8 @@ def bench_setting(
         if agreement_states > 0:
             result["bf16_agreement"] = _plan_agreement(
                 env,
-                icem_of[id(planners["icem compiled"])],
-                icem_of[id(planners["icem compiled bf16"])],
+                icem_planners["icem compiled"],
+                icem_planners["icem compiled bf16"],
                 setting,
                 agreement_states,
             )
