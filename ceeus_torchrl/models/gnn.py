@@ -366,10 +366,9 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         middle GEMM to the mean over neighbours, every LayerNorm applies its
         member's affine inside one fused kernel, and every Linear is a plain
         2-D GEMM. The same code runs eager and under ``torch.compile``, where
-        each stage between two GEMMs fuses into one loop (a CONSTRUCTION
-        model step at P = 128: 5.2-5.6 ms against 7.5-8.8 ms for the batched
-        ``[E, ...]`` formulation compiled, 1 thread). The small global MLP
-        runs batched over members. ``weights`` come from
+        each stage between two GEMMs fuses into one loop
+        (``benchmarks/bench_world_models.py`` times it against the original's
+        edge-list formulation). The small global MLP runs batched over members. ``weights`` come from
         :meth:`_inference_weights`. Autograd takes the batched formulation.
         """
         outs = [
