@@ -23,7 +23,7 @@ planner:                # the options beyond Tables S3/S4 (the env / task groups
   std_ddof: 1
   population_decay: 1.0           # D22 (official iCEM decays the population)
   noise_normalization: original   # original | unit
-  compile: true                   # torch.compile the imagined step (CPU: ~3x faster planning after a 20-30 s compile; eager if compiling fails); false: eager
+  compile: true                   # torch.compile the imagined step (CPU: ~2x faster planning after a 20-30 s compile; eager if compiling fails); false: eager
   matmul_dtype: float32           # bfloat16: the world model's hidden GEMMs in bf16 while planning (not the paper's)
 output_dir: runs/zero_shot/${task.name}_${now:%Y%m%d-%H%M%S}
 
