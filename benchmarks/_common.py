@@ -66,7 +66,7 @@ def matmul_peak_gflops(
 
     Uses the thread count currently set (see :func:`set_threads`). The best
     figure is the ceiling to compare model FLOP rates against
-    (performance.md §2: about 300 GFLOP/s fp32 on the 2-vCPU reference VM).
+    (docs/method.md, "Compute cost": about 300 GFLOP/s fp32 on the 2-vCPU reference VM).
     """
     a = torch.randn(n, n, dtype=dtype, device=device)
     b = torch.randn(n, n, dtype=dtype, device=device)

@@ -2,23 +2,21 @@
 
 Run ``python benchmarks/bench_planner.py`` (options: ``--threads``,
 ``--repeats``, ``--settings construction playground``, ``--no-compile``,
-``--rollout-scope``, ``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
+``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
 E 5, 4 blocks, GNN width 128; PLAYGROUND: same with 4 objects, width 64 and
 static features) it builds one :class:`~ceeus_torchrl.envs.ObjectCentricModelEnv`
 over a :class:`~ceeus_torchrl.models.GNNEnsemble` with the ensemble
 disagreement reward, and times one planning call of
 
 * ``icem compiled``: :class:`~ceeus_torchrl.planners.ICEMPlanner`, tensor fast
-  path, ``compile=True`` (its default ``compile_scope="step"``: one imagined
-  step compiled; the first, compiling call is excluded from the timings and
-  reported);
-* ``icem compiled/rollout``: the same with the whole 30-step rollout in one
-  graph (only with ``--rollout-scope``: its first compile takes minutes);
+  path, ``compile=True`` (one imagined step compiled; the first, compiling
+  call is excluded from the timings and reported);
 * ``icem compiled bf16``: ``icem compiled`` with ``matmul_dtype="bfloat16"``
   (the model's hidden GEMMs in bfloat16; not the paper's precision; skip
   with ``--no-bf16``);
 * ``icem eager``: the same, ``compile=False``;
-* ``icem env.rollout``: the same planner forced onto TorchRL's ``env.rollout``;
+* ``icem env.rollout``: the same planner on a model env without the fast
+  path (:class:`_RolloutOnlyModelEnv`), so it plans through TorchRL's ``env.rollout``;
 * ``torchrl CEMPlanner``: TorchRL's ``CEMPlanner`` on the same env and budget
   (P 128, H 30, 3 iterations, top-k 10);
 * ``icem scatter-GNN``: the eager fast-path planner with the original's
@@ -69,21 +67,22 @@ from _common import matmul_peak_gflops, set_threads  # noqa: E402
 from ceeus_torchrl.envs import ObjectCentricModelEnv  # noqa: E402
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS  # noqa: E402
 from ceeus_torchrl.models import GNNEnsemble  # noqa: E402
-from ceeus_torchrl.planners import ICEMPlanner, icem_settings  # noqa: E402
+from ceeus_torchrl.planners import ICEMPlanner  # noqa: E402
 from ceeus_torchrl.rewards import EnsembleDisagreementReward  # noqa: E402
+from ceeus_torchrl.tasks import get_task  # noqa: E402
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "construction": {
         "dims": {"agent_dim": 10, "object_dim": 12, "static_dim": 0, "action_dim": 4},
         "hidden": 128,
         "num_objects": 4,
-        "task": "construction_free_play",
+        "env": "construction",
     },
     "playground": {
         "dims": {"agent_dim": 4, "object_dim": 6, "static_dim": 3, "action_dim": 2},
         "hidden": 64,
         "num_objects": 4,
-        "task": "playground_free_play",
+        "env": "playground",
     },
 }
 BUDGET = {"planning_horizon": 30, "num_samples": 128, "num_elites": 10, "iterations": 3}
@@ -101,8 +100,16 @@ def _state_spec(setting: dict[str, Any]) -> Composite:
     )
 
 
-def _model_env(transition: Any, setting: dict[str, Any]) -> ObjectCentricModelEnv:
-    return ObjectCentricModelEnv(
+class _RolloutOnlyModelEnv(ObjectCentricModelEnv):
+    """The model env without its tensor fast path: the planner falls back to ``env.rollout``."""
+
+    imagine = None  # not an ImaginationEnv any more
+
+
+def _model_env(
+    transition: Any, setting: dict[str, Any], cls: type = ObjectCentricModelEnv
+) -> ObjectCentricModelEnv:
+    return cls(
         WorldModelWrapper(transition, EnsembleDisagreementReward()),
         state_spec=_state_spec(setting),
         action_spec=Bounded(-1.0, 1.0, (setting["dims"]["action_dim"],)),
@@ -111,7 +118,7 @@ def _model_env(transition: Any, setting: dict[str, Any]) -> ObjectCentricModelEn
 
 
 class _EdgeListTransition(torch.nn.Module):
-    """Positional-tensor wrapper (CONTRACT) of ``bench_world_models.EdgeListGNN``.
+    """Positional-tensor wrapper (the model env's) of ``bench_world_models.EdgeListGNN``.
 
     ``EdgeListGNN`` takes ``[B, E, ...]`` with a fixed number of graphs ``B``;
     the planner's imagined state is ``[Bf, P, E, ...]``, so the leading dims
@@ -169,7 +176,6 @@ def bench_setting(
     threads: int,
     repeats: int,
     use_compile: bool,
-    rollout_scope: bool = False,
     bf16: bool = True,
     agreement_states: int = 8,
     seed: int = 0,
@@ -182,24 +188,22 @@ def bench_setting(
     model.eval()
     env = _model_env(model, setting)
     real: TensorDict = _state_spec(setting).rand()
-    settings = {**icem_settings(setting["task"]), **BUDGET}
+    config = get_task(setting["env"], "free_play").planner_config(**BUDGET)
 
     planners: dict[str, Callable[[], Any]] = {}
     icem_planners: dict[str, ICEMPlanner] = {}
     first_call: dict[str, float] = {}
 
     def add_icem(label: str, env_: ObjectCentricModelEnv, **kw: Any) -> None:
-        planner = icem_planners[label] = ICEMPlanner(env_, **settings, seed=seed, **kw)
+        planner = icem_planners[label] = ICEMPlanner(env_, config, seed=seed, **kw)
         planners[label] = lambda: planner(real.clone())
 
     if use_compile:
         add_icem("icem compiled", env, compile=True)
         if bf16:
             add_icem("icem compiled bf16", env, compile=True, matmul_dtype="bfloat16")
-        if rollout_scope:
-            add_icem("icem compiled/rollout", env, compile=True, compile_scope="rollout")
     add_icem("icem eager", env, compile=False)
-    add_icem("icem env.rollout", env, compile=False, use_fast_path=False)
+    add_icem("icem env.rollout", _model_env(model, setting, _RolloutOnlyModelEnv), compile=False)
     cem = CEMPlanner(
         env, BUDGET["planning_horizon"], BUDGET["iterations"], BUDGET["num_samples"], 10
     )
@@ -422,11 +426,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         help="states of the bf16-vs-fp32 plan comparison (0: skip)",
     )
     parser.add_argument(
-        "--rollout-scope",
-        action="store_true",
-        help="also time compile_scope='rollout' (minutes to compile)",
-    )
-    parser.add_argument(
         "--json", type=Path, default=None, help="also write the results here"
     )
     args = parser.parse_args(argv)
@@ -439,7 +438,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             args.threads,
             args.repeats,
             not args.no_compile,
-            args.rollout_scope,
             not args.no_bf16,
             args.agreement_states,
         )

@@ -113,7 +113,7 @@ class EdgeListGNN:
 def gnn_mflop_per_graph(
     agent: int, obj: int, action: int, hidden: int, n: int, factored: bool
 ) -> float:
-    """Matmul MFLOP per graph (2 per multiply-add), as performance.md §1 counts them."""
+    """Matmul MFLOP per graph (2 per multiply-add; only the GEMMs are counted)."""
     c = agent + action
     w = hidden
     edges = n * (n - 1)
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     print(
         "ratio: speed-up over the edge-list formulation (medians); "
-        "GFLOP/s*: counted on the per-edge FLOPs, as performance.md §3 does"
+        "GFLOP/s*: the per-edge FLOPs over the time, the same work for every variant"
     )
 
 

@@ -1,7 +1,7 @@
 """Multi-step prediction error of GNN vs MLP ensembles on PLAYGROUND (a report, not a test).
 
 Both ensembles are trained on the same PLAYGROUND transitions from a directed
-random policy that pushes objects (environments.md §1.7: pick a random object,
+random policy that pushes objects (docs/method.md, "Held-out model-test data": pick a random object,
 drive to it with a random offset of +-0.15, push it for 10-50 steps, give up
 after a patience of 40 steps). Then each predicts open loop, under the real
 actions, from the start of every 50-step window of held-out rollouts (env

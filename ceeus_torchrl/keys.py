@@ -24,4 +24,7 @@ ACTION = "action"
 SUCCESS = "success"
 """Fraction of objects solved at this step, ``[*B, 1]`` float."""
 
-__all__ = ["ACTION", "AGENT_OBS", "OBJECTS_GOAL", "OBJECTS_OBS", "OBJECTS_STATIC", "SUCCESS"]
+REWARD_PER_MEMBER = "reward_per_member"
+"""Per-member rewards ``[*B, E, 1]``, written by the model env when the reward module keeps E."""
+
+__all__ = ["ACTION", "REWARD_PER_MEMBER", "AGENT_OBS", "OBJECTS_GOAL", "OBJECTS_OBS", "OBJECTS_STATIC", "SUCCESS"]

@@ -19,6 +19,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ceeus_torchrl.keys import SUCCESS
+from ceeus_torchrl.tasks import Task
 
 
 class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
@@ -31,36 +32,79 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     ``"success"`` ``[1]``. Episodes have a fixed length and end with
     ``truncated=True``; no task terminates early.
 
-    Subclasses set ``agent_dim``, ``object_dim``, ``static_dim``,
-    ``goal_dim`` and ``action_dim``, build ``self.model`` / ``self.data``
-    before calling :meth:`_make_specs`, and implement :meth:`_reset_simulation`,
-    :meth:`_simulate`, :meth:`_observation` and :meth:`_reward_and_success`.
+    The task (a :class:`~ceeus_torchrl.tasks.Task` of the registry) supplies
+    the goal sampler, the reward and the success; this class evaluates them
+    at every step on the real state, with the task's set-up constants and the
+    state context of the state before the step (e.g. Stacking's "next block"),
+    and, for tasks with ``sustained_success``, reports success only once it
+    has held on more than ``stable_steps`` consecutive steps.
+
+    Subclasses set ``agent_dim``, ``object_dim``, ``static_dim`` and
+    ``action_dim``, build ``self.model`` / ``self.data`` before calling
+    :meth:`_make_specs`, implement :meth:`_reset_simulation` (which calls
+    :meth:`_sample_goal` once the objects are placed), :meth:`_simulate` and
+    :meth:`_observation`, and call :meth:`sync_task_state` at the end of their
+    set-up.
 
     Args:
         num_objects: number of objects (nodes of the object graph).
-        max_episode_steps: steps after which ``truncated`` (and ``done``) is set.
+        task: the task.
+        max_episode_steps: steps after which ``truncated`` (and ``done``) is
+            set; ``None`` takes the task's length for ``num_objects``.
         seed: seed of the env's own generator; ``None`` draws a random one.
         device: device of the returned tensors.
+        reward_form: one of ``task.reward_forms``.
+        success_form: one of ``task.success_forms``.
+        stable_steps: for sustained-success tasks, the consecutive steps
+            success must have held for (the original's ``stable_T`` = 5).
     """
 
     batch_locked = True
     agent_dim: int
     object_dim: int
     static_dim: int = 0
-    goal_dim: int = 0
     action_dim: int
 
     def __init__(
         self,
         *,
         num_objects: int,
-        max_episode_steps: int,
+        task: Task,
+        max_episode_steps: int | None = None,
         seed: int | None = None,
         device: torch.device | str | None = None,
+        reward_form: str = "paper",
+        success_form: str = "paper",
+        stable_steps: int = 5,
     ) -> None:
+        name = type(self).__name__
+        if reward_form not in task.reward_forms:
+            raise ValueError(
+                f"{name}: unknown reward_form {reward_form!r} for {task.name}; "
+                f"valid: {', '.join(task.reward_forms)}"
+            )
+        if success_form not in task.success_forms:
+            raise ValueError(
+                f"{name}: unknown success_form {success_form!r} for {task.name}; "
+                f"valid: {', '.join(task.success_forms)}"
+            )
+        if int(stable_steps) < 0:
+            raise ValueError(f"{name}: stable_steps must be >= 0, got {stable_steps}")
+        if max_episode_steps is None:
+            max_episode_steps = task.episode_length(int(num_objects))
         if int(max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         super().__init__(device=device, batch_size=())
+        self.task_def = task
+        self.task = task.name
+        self.goal_dim = task.goal_dim
+        self.reward_form = reward_form
+        self.success_form = success_form
+        self.stable_steps = int(stable_steps)
+        self.stable_count = 0
+        self._task_constants: dict = {}
+        self._task_context: dict = {}
+        self._goal: np.ndarray | None = None
         self.num_objects = int(num_objects)
         self.max_episode_steps = int(max_episode_steps)
         self._rng = np.random.default_rng(seed)
@@ -83,9 +127,47 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     def _observation(self) -> dict[str, np.ndarray]:
         """Return ``agent``, ``objects`` and optionally ``static`` / ``goal`` arrays."""
 
-    @abc.abstractmethod
+    # ------------------------------------------------------------------ task
+    def _sample_goal(self) -> None:
+        """Draw the episode's goals from the task (call once the objects are placed)."""
+        goal = self.task_def.sample_goal(self, self._rng)
+        self._goal = None if goal is None else np.asarray(goal, dtype=np.float64)
+
+    def _task_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        obs = self._observation()
+        goal = obs.get("goal")
+        return (
+            torch.as_tensor(obs["agent"], dtype=torch.float32),
+            torch.as_tensor(obs["objects"], dtype=torch.float32),
+            None if goal is None else torch.as_tensor(goal, dtype=torch.float32),
+        )
+
+    def sync_task_state(self) -> None:
+        """Recompute the task's bookkeeping from the current simulator state.
+
+        Refreshes the task's set-up constants and its state context (the
+        next step's, e.g. Stacking's "next block to stack") and zeroes
+        :attr:`stable_count`. Reset calls it; call it yourself after writing a
+        state into ``env.data``.
+        """
+        self.stable_count = 0
+        self._task_constants = self.task_def.constants(self)
+        self._task_context = self.task_def.state_context(*self._task_tensors())
+
     def _reward_and_success(self, obs: dict[str, torch.Tensor]) -> tuple[float, float]:
-        """Return the task reward and the solved fraction for the current state."""
+        """The task reward and the solved fraction at the new state."""
+        task = self.task_def
+        agent, objects, goal = obs["agent"], obs["objects"], obs.get("goal")
+        reward = task.reward(
+            agent, objects, goal, form=self.reward_form,
+            **self._task_constants, **self._task_context,
+        )
+        success = float(task.success(agent, objects, goal, form=self.success_form))
+        self._task_context = task.state_context(agent, objects, goal)
+        if task.sustained_success:
+            self.stable_count = self.stable_count + 1 if success >= 1.0 else 0
+            success = 1.0 if self.stable_count > self.stable_steps else 0.0
+        return float(reward), success
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -145,6 +227,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         # exactly: an exact resume needs it, since collectors reset eagerly.
         self.last_reset_rng_state = self.rng_state()
         self._reset_simulation()
+        self.sync_task_state()
         self._elapsed_steps = 0
         td, _ = self._observation_td()
         false = torch.zeros(1, dtype=torch.bool, device=self.device)

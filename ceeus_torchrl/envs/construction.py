@@ -1,6 +1,6 @@
 """CONSTRUCTION: the Fetch robot and 1 to 8 blocks on a table (CEE-US).
 
-The scene follows ``environments.md`` §2 (CEE-US ``fpp_construction``): the
+The scene follows docs/method.md, "CONSTRUCTION scene" (CEE-US ``fpp_construction``): the
 Fetch robot of gymnasium-robotics with a mocap-driven gripper, an infinite
 table plane at z = 0.4 and N free 5 cm blocks of 2 kg. One env step runs 20
 substeps of 0.002 s (dt = 0.04 s), then ``mj_forward`` so positions are fresh.
@@ -25,8 +25,6 @@ There are no static object features.
 
 from __future__ import annotations
 
-import math
-
 import mujoco
 import numpy as np
 import torch
@@ -39,62 +37,22 @@ from ceeus_torchrl.envs.fetch_assets import (
     fetch_assets,
     simple_scene_xml,
 )
-from ceeus_torchrl.rewards.construction import (
-    FLIP_EVAL_THRESHOLD,
-    FLIP_SHAPING,
-    FLIP_THRESHOLD,
-    PICK_AND_PLACE_EVAL_THRESHOLD,
-    PICK_AND_PLACE_THRESHOLD,
-    STACK_SHAPING,
-    STACK_THRESHOLD,
-    THROW_DENSE_SCALE,
-    THROW_THRESHOLD,
-    flip_reward,
-    flip_success,
-    num_solved_blocks,
-    pick_and_place_reward,
-    pick_and_place_success,
-    stack_reward,
-    stack_success,
-    throw_reward,
-    throw_success,
-)
+from ceeus_torchrl.tasks import Task, get_task
+from ceeus_torchrl.tasks.blocks import TARGET_RANGE
 
 __all__ = [
-    "DEFAULT_EPISODE_STEPS",
     "MAX_BLOCKS",
-    "TASKS",
     "ConstructionEnv",
     "mat2euler",
 ]
 
-TASKS: tuple[str, ...] = (
-    "free_play",
-    "stack",
-    "multitower",
-    "pick_and_place",
-    "throw",
-    "flip",
-)
-DEFAULT_EPISODE_STEPS: dict[str, int] = {
-    "free_play": 100,
-    "stack": 600,
-    "multitower": 600,
-    "pick_and_place": 400,
-    "throw": 200,
-    "flip": 500,
-}
 MAX_BLOCKS = 8
-REWARD_FORMS: tuple[str, ...] = ("paper", "original")
 BACKENDS: tuple[str, ...] = ("fetch", "simple")
 
 N_SUBSTEPS = 20
 ACTION_SCALE = 0.05
-OBJ_RANGE = 0.15
-TARGET_RANGE = 0.15
+OBJ_RANGE = TARGET_RANGE
 GRIPPER_EXTRA_HEIGHT = 0.2
-ROBOT_BASE_XY = (0.69189994, 0.74409998)
-MANIPULABILITY_RADIUS = 0.8531
 SHOULDER_POS = (0.8415, 0.7452, 0.786)
 """Fetch's shoulder-lift joint after the setup; centre of the simple backend's reach sphere."""
 SIMPLE_REACH_RADIUS = 1.0
@@ -133,43 +91,34 @@ def mat2euler(mat: np.ndarray) -> np.ndarray:
 class ConstructionEnv(ObjectCentricMujocoEnv):
     """The CEE-US CONSTRUCTION environment (Fetch + blocks) as a TorchRL env.
 
-    Tasks (goal sampling as ``environments.md`` §2.7, all with the env's own
-    seeded generator):
+    Tasks are those of :mod:`ceeus_torchrl.tasks` for CONSTRUCTION
+    (``free_play``, ``stack``, ``multitower``, ``pick_and_place``, ``throw``,
+    ``flip``); each task file holds its goal sampler (drawn with the env's own
+    seeded generator), reward, success and episode length.
 
-    * ``"free_play"``: no goal, reward 0, success 0 (100 steps);
-    * ``"stack"``: one tower (600 steps);
-    * ``"multitower"``: 1 tower for N < 3, 2 for 3 <= N <= 5, else 3; N = 4 gives
-      the paper's "2+2" (600 steps);
-    * ``"pick_and_place"``: the last block's goal is in the air with
-      probability 0.5 (400 steps);
-    * ``"throw"``: goal sites 0.16-0.20 m beyond the manipulability radius (200 steps);
-    * ``"flip"``: +90 deg about x for every block (500 steps).
-
-    The reward is the task reward of Eqs. S3-S8
-    (:mod:`ceeus_torchrl.rewards.construction`, the same functions a planner
-    uses on imagined states) evaluated at the new state. For stacking, the
-    "next block to stack" is the number of blocks solved at the state *before*
-    the step (the planner's current real state). ``("next", "success")`` is the
-    solved fraction at the new state with the evaluation thresholds
-    (Pick & Place 0.05 m, Throwing the 0.2 x 0.2 site, Flipping 0.087 rad). For
-    ``stack`` / ``multitower`` it is binary: 1.0 once all blocks have been
-    within 0.02 m of their goals on more than ``stable_steps`` consecutive steps
-    (the count includes the current step; ``stable_steps=0`` gives the
-    instantaneous check), else 0.0. The count is :attr:`stable_count`.
+    The reward is the task's reward (the same function a planner uses on
+    imagined states) evaluated at the new state, with the task's state context
+    of the state *before* the step (Stacking's "next block to stack" is the
+    count of blocks solved at the planner's current real state).
+    ``("next", "success")`` is the task's solved fraction at the new state.
+    For sustained-success tasks (stacking) it is binary: 1.0 once the task's
+    success has held on more than ``stable_steps`` consecutive steps (the count
+    includes the current step; ``stable_steps=0`` gives the instantaneous
+    check), else 0.0. The count is :attr:`stable_count`.
 
     Args:
         num_blocks: number of blocks, 1 to 8.
-        task: one of :data:`TASKS`.
+        task: a CONSTRUCTION task of :mod:`ceeus_torchrl.tasks` by name, or a :class:`Task`.
         seed: seed of the env's own generator (``None``: random).
         max_episode_steps: episode length; ``None`` takes the task's default.
         reward_form: ``"paper"`` (Eqs. S3-S8) or ``"original"`` (the original
-            planning costs, negated; only Throwing differs, method.md D16).
+            planning costs, negated; only Throwing differs, docs/deviations.md D16).
         stable_steps: stacking success needs all blocks in place on more than
             this many consecutive steps (the original's ``stable_T`` = 5).
         disable_base_contacts: remove the meaningless robot-base/table contacts.
         backend: ``"fetch"`` (the gymnasium-robotics Fetch robot) or
             ``"simple"`` (a dependency-free mocap gripper with Fetch's finger
-            parameters and the same names, environments.md §4.1; no arm, so
+            parameters and the same names, docs/deviations.md D26; no arm, so
             the mocap target is clipped to a sphere of
             :data:`SIMPLE_REACH_RADIUS` around Fetch's shoulder and to z >= 0.4;
             no arm-link collisions; a box palm). Same observation and action.
@@ -195,13 +144,12 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
     agent_dim = 10
     object_dim = 12
     static_dim = 0
-    goal_dim = 3  # 0 on free-play instances (no goal key)
     action_dim = 4
 
     def __init__(
         self,
         num_blocks: int = 4,
-        task: str = "free_play",
+        task: str | Task = "free_play",
         *,
         seed: int | None = None,
         max_episode_steps: int | None = None,
@@ -223,35 +171,25 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             raise ValueError(
                 f"num_blocks must be an integer in 1..{MAX_BLOCKS}, got {num_blocks!r}"
             )
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
-        if reward_form not in REWARD_FORMS:
-            raise ValueError(
-                f"unknown reward_form {reward_form!r}; valid: {', '.join(REWARD_FORMS)}"
-            )
+        task_def = get_task("construction", task) if isinstance(task, str) else task
+        if task_def.env != "construction":
+            raise ValueError(f"ConstructionEnv: {task_def!r} is not a CONSTRUCTION task")
         if backend not in BACKENDS:
             raise ValueError(
                 f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}"
             )
-        if int(stable_steps) < 0:
-            raise ValueError(f"stable_steps must be >= 0, got {stable_steps}")
-        if max_episode_steps is None:
-            max_episode_steps = DEFAULT_EPISODE_STEPS[task]
         super().__init__(
             num_objects=int(num_blocks),
+            task=task_def,
             max_episode_steps=max_episode_steps,
             seed=seed,
             device=device,
+            reward_form=reward_form,
+            stable_steps=stable_steps,
         )
-        self.task = task
         self.backend = backend
-        self.reward_form = reward_form
-        self.stable_steps = int(stable_steps)
-        self.goal_dim = 0 if task == "free_play" else 3
         self.n_substeps = N_SUBSTEPS
-        targets = {"throw": "pad", "flip": "none", "free_play": "none"}.get(
-            task, "sphere"
-        )
+        targets = task_def.goal_marker or "none"
         if backend == "fetch":
             self.xml = construction_scene_xml(
                 self.num_objects, targets=targets, assets=fetch_assets()
@@ -267,9 +205,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         self.dt = self.model.opt.timestep * self.n_substeps
         self._lookup_ids()
         self._env_setup()
-        self._goal = np.zeros((self.num_objects, 3))
-        self._num_solved = 0
-        self.stable_count = 0
         self._make_specs()
 
     # ------------------------------------------------------------------ setup
@@ -305,7 +240,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         self._vel6 = np.zeros(6)
 
     def _env_setup(self) -> None:
-        """One-time setup of gym's ``FetchEnv._env_setup`` (environments.md §2.3)."""
+        """One-time setup of gym's ``FetchEnv._env_setup`` (docs/method.md, "CONSTRUCTION scene")."""
         m, d = self.model, self.data
         for i, adr in enumerate(self._object_qpos):
             d.qpos[adr : adr + 7] = (1.25, 0.53, 0.4 + 0.06 * i, 1.0, 0.0, 0.0, 0.0)
@@ -332,69 +267,17 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         self._initial_state = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
         mujoco.mj_getState(m, d, self._initial_state, _STATE_SPEC)
 
-    # --------------------------------------------------------------- sampling
     @property
     def goal(self) -> np.ndarray | None:
-        """The current goals ``[N, 3]`` (a copy), or ``None`` in free play."""
-        return None if self.task == "free_play" else self._goal.copy()
-
-    def _uniform(self, size: int) -> np.ndarray:
-        return self._rng.uniform(-TARGET_RANGE, TARGET_RANGE, size=size)
-
-    def _sample_goal(self) -> np.ndarray:
-        n = self.num_objects
-        g0 = self.initial_gripper_pos
-        h = self.height_offset
-        goals = np.zeros((n, 3))
-        if self.task == "stack":
-            base = g0 + self._uniform(3) + np.array([-0.05, 0.0, 0.0])
-            goals[:, :2] = base[:2]
-            goals[:, 2] = h + 0.05 * np.arange(n)
-        elif self.task == "multitower":
-            towers = 1 if n < 3 else (2 if n <= 5 else 3)
-            bases: list[np.ndarray] = []
-            for _ in range(towers):
-                xy = g0[:2] + self._uniform(2)
-                while not all(np.linalg.norm(xy - b) >= 0.06 for b in bases):
-                    xy = g0[:2] + self._uniform(2)
-                bases.append(xy)
-            heights = [h] * towers
-            for i in range(n):
-                t = i % towers
-                goals[i, :2] = bases[t]
-                goals[i, 2] = heights[t]
-                heights[t] += 0.05
-        elif self.task == "pick_and_place":
-            first = g0 + self._uniform(3) + np.array([-0.05, 0.0, 0.0])
-            first[2] = h
-            if self._rng.uniform() < 0.5:
-                first[2] += self._rng.uniform(0.1, 0.45)
-            goals[0] = first
-            for i in range(1, n):
-                xy = g0[:2] + self._uniform(2)
-                while not all(
-                    np.linalg.norm(xy - goals[j, :2]) > 0.071 for j in range(i)
-                ):
-                    xy = g0[:2] + self._uniform(2)
-                goals[i] = (xy[0], xy[1], h)
-            goals[[0, -1]] = goals[[-1, 0]]
-        elif self.task == "throw":
-            phi = np.linspace(math.radians(50.0), math.radians(130.0), n)
-            self._rng.shuffle(phi)
-            radius = MANIPULABILITY_RADIUS + self._rng.uniform(0.16, 0.20, size=n)
-            goals[:, 0] = ROBOT_BASE_XY[0] + radius * np.sin(phi)
-            goals[:, 1] = ROBOT_BASE_XY[1] + radius * np.cos(phi)
-            goals[:, 2] = h
-        elif self.task == "flip":
-            goals[:, 0] = math.pi / 2
-        return goals
+        """The current goals ``[N, 3]`` (a copy), or ``None`` without a goal."""
+        return None if self._goal is None else self._goal.copy()
 
     # ------------------------------------------------------------------ hooks
     def _reset_simulation(self) -> None:
         m, d = self.model, self.data
         mujoco.mj_setState(m, d, self._initial_state, _STATE_SPEC)
         gripper_xy = self.initial_gripper_pos[:2]
-        min_sep = 0.08 if self.task == "throw" else 0.06
+        min_sep = self.task_def.block_spacing
         placed: list[np.ndarray] = []
         for adr in self._object_qpos:
             for _ in range(100_000):
@@ -409,32 +292,12 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             d.qpos[adr : adr + 2] = xy
             d.qpos[adr + 2] = self.height_offset
         mujoco.mj_forward(m, d)
-        self._goal = self._sample_goal()
+        self._sample_goal()
         if len(self._target_sites):
             m.site_pos[self._target_sites] = self._goal
-            if self.task == "throw":
-                m.site_pos[self._target_sites, 2] = 0.4 + 5e-4
+            if self.task_def.goal_marker == "pad":  # flat on the table
+                m.site_pos[self._target_sites, 2] = TABLE_HEIGHT + 5e-4
             mujoco.mj_kinematics(m, d)
-        self.sync_task_state()
-
-    def sync_task_state(self) -> None:
-        """Recompute the stacking bookkeeping from the current simulator state.
-
-        Sets the number of blocks solved (the next step's "next block to stack")
-        and zeroes :attr:`stable_count`. Reset calls it; call it yourself after
-        writing a state into ``env.data``.
-        """
-        self.stable_count = 0
-        self._num_solved = 0
-        if self.task in ("stack", "multitower"):
-            obs = self._observation()
-            self._num_solved = int(
-                num_solved_blocks(
-                    torch.as_tensor(obs["objects"]),
-                    torch.as_tensor(obs["goal"]),
-                    STACK_THRESHOLD,
-                )
-            )
 
     def _simulate(self, action: np.ndarray) -> None:
         m, d = self.model, self.data
@@ -486,51 +349,3 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         if self.goal_dim:
             out["goal"] = self._goal
         return out
-
-    def _reward_and_success(self, obs: dict[str, torch.Tensor]) -> tuple[float, float]:
-        task = self.task
-        if task == "free_play":
-            return 0.0, 0.0
-        agent, objects, goal = obs["agent"], obs["objects"], obs["goal"]
-        if task in ("stack", "multitower"):
-            reward = stack_reward(
-                agent,
-                objects,
-                goal,
-                self._num_solved,
-                threshold=STACK_THRESHOLD,
-                shaping=STACK_SHAPING,
-            )
-            self._num_solved = int(num_solved_blocks(objects, goal, STACK_THRESHOLD))
-            all_in_place = bool(stack_success(objects, goal, STACK_THRESHOLD))
-            self.stable_count = self.stable_count + 1 if all_in_place else 0
-            success = 1.0 if self.stable_count > self.stable_steps else 0.0
-            return float(reward), success
-        if task == "pick_and_place":
-            reward = pick_and_place_reward(
-                objects, goal, threshold=PICK_AND_PLACE_THRESHOLD
-            )
-            success = pick_and_place_success(
-                objects, goal, PICK_AND_PLACE_EVAL_THRESHOLD
-            )
-        elif task == "throw":
-            reward = throw_reward(
-                objects,
-                goal,
-                threshold=THROW_THRESHOLD,
-                dense_scale=THROW_DENSE_SCALE,
-                form=self.reward_form,
-                height_threshold=self.height_offset,
-            )
-            success = throw_success(objects, goal, THROW_THRESHOLD)
-        else:  # flip
-            reward = flip_reward(
-                agent,
-                objects,
-                goal,
-                torch.as_tensor(self.initial_gripper_pos, dtype=agent.dtype),
-                threshold=FLIP_THRESHOLD,
-                shaping=FLIP_SHAPING,
-            )
-            success = flip_success(objects, goal, FLIP_EVAL_THRESHOLD)
-        return float(reward), float(success)

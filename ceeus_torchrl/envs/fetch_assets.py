@@ -246,7 +246,7 @@ SIMPLE_GRIPPER_START = (1.3419, 0.7491, 0.5548)
 
 
 def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
-    """The CONSTRUCTION scene with the dependency-free "simple" gripper (environments.md §4.1).
+    """The CONSTRUCTION scene with the dependency-free "simple" gripper (docs/deviations.md D26).
 
     A mocap body welded (Fetch's solref / solimp, identity relative pose) to a
     free ``robot0:gripper_link`` (1.5 kg, a 4 x 7 x 4 cm box palm) carrying two

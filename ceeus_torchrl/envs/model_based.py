@@ -1,9 +1,15 @@
-"""The object-centric model-based env: imagination inside a world-model ensemble."""
+"""The object-centric model-based env: imagination inside a world-model ensemble.
+
+:class:`ObjectCentricModelEnv` is an ordinary TorchRL ``ModelBasedEnvBase``
+and implements :class:`ceeus_torchrl.planners.ImaginationEnv`, the small
+interface of the planner's tensor fast path. The imagined-step loop exists
+once, in :meth:`ObjectCentricModelEnv.imagine`.
+"""
 
 from __future__ import annotations
 
 import inspect
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack, contextmanager
 
 import torch
@@ -13,14 +19,14 @@ from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import WorldModelWrapper
 
-from ceeus_torchrl.keys import ACTION
+from ceeus_torchrl.keys import ACTION, REWARD_PER_MEMBER
 
 __all__ = ["REWARD_PER_MEMBER", "ObjectCentricModelEnv"]
 
-REWARD_PER_MEMBER = "reward_per_member"
-"""Key of the per-member rewards ``[*B, E, 1]`` (TensorDict path, when the reward module keeps E)."""
-
 _STATE_ROOTS = ("agent", "objects")
+
+State = dict[NestedKey, torch.Tensor]
+StepFn = Callable[[State, torch.Tensor], tuple[State, torch.Tensor]]
 
 
 def _unbatch(spec, batch_dims: int):
@@ -192,11 +198,6 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
         )
 
     # ------------------------------------------------------------- fast path
-    @property
-    def state_keys(self) -> list[NestedKey]:
-        """The state keys (leaves of the observation spec)."""
-        return list(self._state_shapes)
-
     def _expand(
         self, key: NestedKey, value: torch.Tensor, batch_dims: int
     ) -> torch.Tensor:
@@ -249,7 +250,7 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
     def prepared(
         self, matmul_dtype: torch.dtype | None = None
     ) -> Iterator[ObjectCentricModelEnv]:
-        """Let the models precompute their inference weights for a block of calls.
+        """Let the models precompute their inference weights for a block of calls (nestable).
 
         Enters the ``prepared()`` context of the transition and reward
         modules that have one (e.g. :meth:`GNNEnsembleNet.prepared`, which
@@ -282,59 +283,70 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
                 )
             yield self
 
-    @staticmethod
-    def _first(out) -> torch.Tensor:
-        return out[0] if isinstance(out, (tuple, list)) else out
+    def imagine_step(self, state: State, action: torch.Tensor) -> tuple[State, torch.Tensor]:
+        """One imagined step on tensors: the next state and the reward.
+
+        Calls ``transition.module`` and ``reward.module`` directly, with no
+        TensorDict (the planner's hot loop; static shapes, so it compiles).
+
+        Args:
+            state: ``{key: tensor [*B, E, ...]}`` as :meth:`expand_state` returns.
+            action: ``[*B, A]``, shared by all members.
+
+        Returns:
+            The next state and the reward ``[*B]`` (member mean) or ``[*B, E]``
+            (where the reward module returns per-member rewards ``[*B, E, 1]``).
+        """
+        tensors = dict(state)
+        tensors[ACTION] = action
+        outs = self.transition_model.module(*[tensors[k] for k in self._tr_in])
+        if not isinstance(outs, (tuple, list)):
+            outs = (outs,)
+        nxt = dict(state)
+        for key, value in zip(self._tr_out, outs, strict=True):
+            nxt[key] = value
+        tensors.update(nxt)
+        reward = self.reward_model.module(*[tensors[k] for k in self._rw_in])
+        if isinstance(reward, (tuple, list)):
+            reward = reward[0]
+        return nxt, reward.squeeze(-1)
 
     def imagine(
-        self, state: Mapping[NestedKey, torch.Tensor], actions: torch.Tensor
+        self,
+        state: Mapping[NestedKey, torch.Tensor],
+        actions: torch.Tensor,
+        *,
+        step: StepFn | None = None,
     ) -> torch.Tensor:
         """Roll every member forward under ``actions`` and return the per-step rewards.
 
-        Calls ``transition.module`` and ``reward.module`` directly on tensors,
-        with no TensorDict per step (the planner's hot loop). The reward
-        module's context is reset once with the initial state.
+        The reward module's per-rollout context is reset once with the initial state.
 
         Args:
             state: ``{key: tensor [*B, E, ...]}`` as :meth:`expand_state` returns.
             actions: ``[*B, H, A]``, shared by all members.
+            step: a drop-in for :meth:`imagine_step` (e.g. its ``torch.compile``'d form).
 
         Returns:
-            Rewards ``[*B, H]`` (member mean where the module returns ``[*B, E, 1]``).
+            Rewards ``[*B, H]``, or ``[*B, H, E]`` where the reward module
+            returns per-member rewards.
         """
-        tensors = dict(state)
-        missing = [k for k in self._needed if k not in tensors]
+        missing = [k for k in self._needed if k not in state]
         if missing:
             raise KeyError(f"imagine: state lacks {missing}")
         if actions.dim() < 2:
-            raise ValueError(
-                f"actions must be [*B, H, A], got shape {tuple(actions.shape)}"
-            )
+            raise ValueError(f"actions must be [*B, H, A], got shape {tuple(actions.shape)}")
+        # Contiguous copies: the first step then sees the strides of the later
+        # ones, so a compiled step compiles once.
+        tensors = {key: value.contiguous() for key, value in state.items()}
         self._reset_reward_context(tensors)
-        if torch.compiler.is_compiling():
-            return self._imagine_loop(tensors, actions)
+        step = step or self.imagine_step
         with self.prepared():
-            return self._imagine_loop(tensors, actions)
-
-    def _imagine_loop(
-        self, tensors: dict[NestedKey, torch.Tensor], actions: torch.Tensor
-    ) -> torch.Tensor:
-        transition = self.transition_model.module
-        reward = self.reward_model.module
-        tr_in, tr_out, rw_in = self._tr_in, self._tr_out, self._rw_in
-        rewards = []
-        for t in range(actions.shape[-2]):
-            tensors[ACTION] = actions[..., t, :]
-            outs = transition(*[tensors[k] for k in tr_in])
-            if not isinstance(outs, (tuple, list)):
-                outs = (outs,)
-            for key, value in zip(tr_out, outs, strict=True):
-                tensors[key] = value
-            r = self._first(reward(*[tensors[k] for k in rw_in]))
-            if r.dim() == actions.dim():  # [*B, E, 1]: reduce the members
-                r = r.mean(dim=-2)
-            rewards.append(r.squeeze(-1))
-        return torch.stack(rewards, dim=-1)
+            rewards = []
+            for t in range(actions.shape[-2]):
+                tensors, reward = step(tensors, actions[..., t, :])
+                rewards.append(reward)
+        return torch.stack(rewards, dim=actions.dim() - 2)
 
     # ------------------------------------------------------- TensorDict path
     def _state_td(self, tensordict: TensorDictBase) -> TensorDict:
@@ -430,7 +442,3 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Imagination never ends: identity."""
         return tensordict
-
-    def extra_state_keys(self) -> Sequence[NestedKey]:
-        """Keys the models read beyond the transition's own inputs (e.g. goals)."""
-        return [k for k in self._needed if k not in self._tr_in]

@@ -1,6 +1,6 @@
 """PLAYGROUND: a planar MuJoCo arena with a force-controlled sphere and objects.
 
-The scene follows ``environments.md`` §1 (the CEE-US ``playground`` env): a
+The scene follows docs/method.md, "PLAYGROUND scene" (the CEE-US ``playground`` env): a
 2.0 half-size floor inside four walls (inner faces at +-1.9), a sphere agent
 of radius 0.1 driven by two motors (gear 100, joint damping 50), and up to
 eight objects of four types. Every object moves in the plane only (slide x,
@@ -12,7 +12,9 @@ Observation keys (``ceeus_torchrl.keys``):
 * ``("agent", "observation")`` ``[4]``: x, y, vx, vy (velocities raw, m/s).
 * ``("objects", "observation")`` ``[N, 6]``: x, y, theta, vx, vy, omega (raw).
 * ``("objects", "static")`` ``[N, 3]``: the RGB colour of the object type.
-* ``("objects", "goal")`` ``[N, 2]``: push task only; the shared target.
+* ``("objects", "goal")`` ``[N, 2]``: tasks with a goal (push); the shared target.
+
+The tasks (goal sampler, reward, success) are in :mod:`ceeus_torchrl.tasks`.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ import torch
 from tensordict import TensorDictBase
 
 from ceeus_torchrl.envs._mujoco_base import ObjectCentricMujocoEnv
-from ceeus_torchrl.keys import OBJECTS_GOAL, OBJECTS_OBS, SUCCESS
-from ceeus_torchrl.rewards.playground import PUSH_FORMS, push_reward, push_success
+from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS, SUCCESS
+from ceeus_torchrl.tasks import Task, get_task
 
 
 @dataclass(frozen=True)
@@ -93,8 +95,6 @@ OBJECT_TYPES: dict[str, PlaygroundObjectType] = {
 
 VALID_OBJECT_TYPES: tuple[str, ...] = tuple(OBJECT_TYPES)
 DEFAULT_OBJECTS: tuple[str, ...] = ("cube", "cube_light", "cylinder", "pyramid")
-TASKS: tuple[str, ...] = ("free_play", "push")
-DEFAULT_EPISODE_STEPS: dict[str, int] = {"free_play": 200, "push": 500}
 MAX_OBJECTS = 8
 
 ARENA_SIZE = 2.0
@@ -105,7 +105,21 @@ N_SUBSTEPS = 20
 AGENT_INIT_RANGE = 1.6
 OBJECT_RADIUS_RANGE = (0.3, 1.4)
 MIN_SPACING_RANGE = (0.4, 0.6)
-GOAL_RANGE = ARENA_SIZE - 0.3
+
+
+def default_objects(n: int) -> list[str]:
+    """An object list of ``n`` objects: one of each type for 4, the original push6 mix for 6.
+
+    6 gives 1 cube, 1 light cube, 2 cylinders and 2 pyramids; other counts
+    cycle through the four types.
+
+    Examples:
+        >>> default_objects(6)
+        ['cube', 'cube_light', 'cylinder', 'cylinder', 'pyramid', 'pyramid']
+    """
+    if n == 6:
+        return ["cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"]
+    return [VALID_OBJECT_TYPES[i % 4] for i in range(n)]
 
 
 def canonical_object_order(objects: Sequence[str]) -> tuple[str, ...]:
@@ -208,24 +222,24 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
     holds the order the observation uses; the static colours come from the
     object definitions in :data:`OBJECT_TYPES`.
 
-    Reset (``environments.md`` §1.4): agent at ``U(-1.6, 1.6)^2``; a spacing
+    Reset (docs/method.md, "PLAYGROUND reset"): agent at ``U(-1.6, 1.6)^2``; a spacing
     ``d ~ U(0.4, 0.6)``; each object at polar ``r ~ U(0.3, 1.4)``,
     ``phi ~ U(0, 2 pi)`` around the origin, redrawn until it is more than
     ``d`` from the agent and all objects placed before; zero rotation and
-    velocity. For ``task="push"`` one target ``g ~ U(-1.7, 1.7)^2`` is then
-    drawn and shared by all objects. All draws use the env's own generator.
+    velocity. The task then draws its goal (push: one target shared by all
+    objects). All draws use the env's own generator.
 
     Args:
         objects: object type names, 1 to 8 of ``"cube"``, ``"cube_light"``,
             ``"cylinder"``, ``"pyramid"`` (repeats allowed).
-        task: ``"free_play"`` (no goal, reward 0) or ``"push"``.
+        task: a PLAYGROUND task of :mod:`ceeus_torchrl.tasks` by name
+            (``"free_play"``: no goal, reward 0; ``"push"``) or a :class:`Task`.
         seed: seed of the env's generator (same seed, same resets).
-        max_episode_steps: episode length; ``None`` takes 200 for free play
-            and 500 for push (the push6 setting of the paper uses 700).
-        reward_form: ``"paper"`` (Eq. S2) or ``"original"`` (the original
-            code's cost form); see :func:`ceeus_torchrl.rewards.push_reward`.
-        success_form: ``"paper"`` (L2 < 0.35) or ``"original"`` (box check
-            0.35, 0.40 for N > 5); see :func:`ceeus_torchrl.rewards.push_success`.
+        max_episode_steps: episode length; ``None`` takes the task's (free
+            play 200; push 500, 700 with more than five objects).
+        reward_form: ``"paper"`` or ``"original"``; see the task
+            (:mod:`ceeus_torchrl.tasks.push`).
+        success_form: ``"paper"`` or ``"original"``; see the task.
         sort_objects: sort ``objects`` into the canonical type order.
         device: device of the returned tensors.
 
@@ -248,7 +262,7 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
     def __init__(
         self,
         objects: Sequence[str] = DEFAULT_OBJECTS,
-        task: str = "free_play",
+        task: str | Task = "free_play",
         *,
         seed: int | None = None,
         max_episode_steps: int | None = None,
@@ -270,32 +284,20 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
             raise ValueError(
                 f"PlaygroundEnv: needs 1 to {MAX_OBJECTS} objects, got {len(objects)}"
             )
-        if task not in TASKS:
-            raise ValueError(
-                f"PlaygroundEnv: unknown task {task!r}; valid tasks are {TASKS}"
-            )
-        for what, form in (
-            ("reward_form", reward_form),
-            ("success_form", success_form),
-        ):
-            if form not in PUSH_FORMS:
-                raise ValueError(
-                    f"PlaygroundEnv: unknown {what} {form!r}; valid forms are {PUSH_FORMS}"
-                )
+        task_def = get_task("playground", task) if isinstance(task, str) else task
+        if task_def.env != "playground":
+            raise ValueError(f"PlaygroundEnv: {task_def!r} is not a PLAYGROUND task")
         self.object_types: tuple[str, ...] = (
             canonical_object_order(objects) if sort_objects else objects
         )
-        self.task = task
-        self.reward_form = reward_form
-        self.success_form = success_form
-        self.goal_dim = 2 if task == "push" else 0
-        if max_episode_steps is None:
-            max_episode_steps = DEFAULT_EPISODE_STEPS[task]
         super().__init__(
             num_objects=len(objects),
+            task=task_def,
             max_episode_steps=max_episode_steps,
             seed=seed,
             device=device,
+            reward_form=reward_form,
+            success_form=success_form,
         )
         self.n_substeps = N_SUBSTEPS
         self.xml = playground_xml(self.object_types)
@@ -305,8 +307,7 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         self._static = np.array(
             [OBJECT_TYPES[t].rgb for t in self.object_types], dtype=np.float32
         )
-        self._goal = np.zeros(2, dtype=np.float64)
-        if task != "push":  # hide the target marker
+        if not self.goal_dim:  # hide the target marker
             self.model.geom_rgba[self.model.geom("target").id, 3] = 0.0
         self._make_specs()
 
@@ -366,9 +367,9 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         d.qpos[self._agent_qpos] = agent
         d.qpos[self._obj_qpos[:, 0]] = objects[:, 0]
         d.qpos[self._obj_qpos[:, 1]] = objects[:, 1]
-        if self.task == "push":
-            self._goal = self._rng.uniform(-GOAL_RANGE, GOAL_RANGE, size=2)
-            d.mocap_pos[self._target_mocap, :2] = self._goal
+        self._sample_goal()
+        if self._goal is not None:  # the marker shows the first object's goal
+            d.mocap_pos[self._target_mocap, :2] = self._goal[0, :2]
         mujoco.mj_forward(m, d)
 
     def _simulate(self, action: np.ndarray) -> None:
@@ -384,35 +385,27 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
             ),
             "static": self._static,
         }
-        if self.task == "push":
-            out["goal"] = np.broadcast_to(self._goal, (self.num_objects, 2))
+        if self._goal is not None:
+            out["goal"] = self._goal
         return out
-
-    def _reward_and_success(self, obs: dict[str, torch.Tensor]) -> tuple[float, float]:
-        if self.task == "free_play":
-            return 0.0, 0.0
-        xy, goal = obs["objects"][:, :2], obs["goal"]
-        reward = push_reward(xy, goal, form=self.reward_form)
-        success = push_success(xy, goal, form=self.success_form)
-        return float(reward), float(success)
 
     def _reset(
         self, tensordict: TensorDictBase | None = None, **kwargs
     ) -> TensorDictBase:
         td = super()._reset(tensordict, **kwargs)
-        if self.task == "push":  # the initial state may already be (partly) solved
-            xy = td.get(OBJECTS_OBS)[:, :2]
-            td.set(
-                SUCCESS,
-                push_success(xy, td.get(OBJECTS_GOAL), form=self.success_form)[None],
+        if self.goal_dim:  # the initial state may already be (partly) solved
+            success = self.task_def.success(
+                td.get(AGENT_OBS), td.get(OBJECTS_OBS), td.get(OBJECTS_GOAL),
+                form=self.success_form,
             )
+            td.set(SUCCESS, success.reshape(1))
         return td
 
     # ------------------------------------------------------------- inspection
     @property
     def goal(self) -> np.ndarray | None:
-        """The current push target ``(x, y)``, or ``None`` in free play."""
-        return self._goal.copy() if self.task == "push" else None
+        """The current (shared) target ``(x, y)``, or ``None`` without a goal."""
+        return None if self._goal is None else self._goal[0].copy()
 
     def __repr__(self) -> str:
         return (
@@ -426,8 +419,8 @@ __all__ = [
     "OBJECT_TYPES",
     "PlaygroundEnv",
     "PlaygroundObjectType",
-    "TASKS",
     "VALID_OBJECT_TYPES",
     "canonical_object_order",
+    "default_objects",
     "playground_xml",
 ]

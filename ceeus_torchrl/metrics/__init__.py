@@ -11,10 +11,9 @@ from ceeus_torchrl.metrics.interaction import (
     playground_interaction_metrics,
 )
 from ceeus_torchrl.metrics.prediction_error import multistep_prediction_error
-from ceeus_torchrl.metrics.success import TASK_SCORING, episode_score
+from ceeus_torchrl.metrics.success import episode_score
 
 __all__ = [
-    "TASK_SCORING",
     "DirectedRandomPolicy",
     "construction_interaction_metrics",
     "directed_random_episodes",

@@ -2,7 +2,7 @@
 
 The policy picks a random object, drives towards it with a random offset of
 +-0.15, pushes it for 10-50 steps and gives up after a patience of 40 approach
-steps (``environments.md`` §1.7), so that objects move far more often than
+steps (docs/method.md, "Held-out model-test data"), so that objects move far more often than
 under uniform random actions.
 """
 
@@ -80,7 +80,7 @@ def directed_random_episodes(episodes: int, seed: int, **env_kwargs) -> TensorDi
     """Episodes of :class:`DirectedRandomPolicy` in free-play PLAYGROUND.
 
     The original's model-test set is 50 such episodes of 200 steps with env
-    seed 10 (``environments.md`` §1.7).
+    seed 10 (docs/method.md, "Held-out model-test data").
 
     Args:
         episodes: number of episodes.

@@ -1,15 +1,15 @@
 """Episode scores of the zero-shot tasks, from the per-step solved fraction.
 
 The envs report ``("next", "success")``, the fraction of objects solved at each
-step. How a whole episode is scored depends on the task (``environments.md``
-§2.9, the original's evaluation notebook):
+step. How a whole episode is scored is the task's ``scoring``
+(:mod:`ceeus_torchrl.tasks`; the original's evaluation rules, docs/method.md,
+"Zero-shot evaluation protocol"):
 
-- ``"final"`` (push, throw, flip): the solved fraction at the last step;
-- ``"sustained"`` (pick & place): the largest fraction held on more than
-  ``stable_steps`` consecutive steps;
-- ``"max"`` (stack, multitower): the episode maximum. The CONSTRUCTION env
-  already reports stacking success as 1.0 only once the towers have stood for
-  more than ``stable_steps`` steps, so this is 1 exactly when they stood stably.
+- ``"final"``: the solved fraction at the last step (push, throw, flip);
+- ``"sustained"``: the largest fraction held on more than ``stable_steps``
+  consecutive steps (pick & place);
+- ``"max"``: the episode maximum (stacking, whose env success is already 1.0
+  only once the towers have stood for more than ``stable_steps`` steps).
 """
 
 from __future__ import annotations
@@ -20,14 +20,6 @@ import torch
 
 EpisodeScoring = Literal["final", "sustained", "max"]
 
-TASK_SCORING: dict[str, EpisodeScoring] = {
-    "push": "final",
-    "throw": "final",
-    "flip": "final",
-    "pick_and_place": "sustained",
-    "stack": "max",
-    "multitower": "max",
-}
 
 
 def _sustained(success: torch.Tensor, window: int) -> torch.Tensor:
@@ -73,4 +65,4 @@ def episode_score(
     raise ValueError(f"unknown scoring {scoring!r}; expected one of 'final', 'sustained', 'max'")
 
 
-__all__ = ["TASK_SCORING", "EpisodeScoring", "episode_score"]
+__all__ = ["EpisodeScoring", "episode_score"]

@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
+from ceeus_torchrl.models._base import EnsembleWorldModel
 from ceeus_torchrl.models.checkpoint import (
     atomic_torch_save,
     build_world_model,
     load_world_model,
     save_world_model,
 )
-from ceeus_torchrl.models.gnn import ENV_DIMS, GNNEnsemble, GNNEnsembleNet, off_diagonal
+from ceeus_torchrl.models.gnn import GNNEnsemble, GNNEnsembleNet
 from ceeus_torchrl.models.layers import (
     EnsembleLayerNorm,
     EnsembleLinear,
     EnsembleMLP,
     ensemble_init_,
+    off_diagonal,
 )
 from ceeus_torchrl.models.mlp import MLPEnsemble, MLPEnsembleNet
 from ceeus_torchrl.models.normalizer import RunningNormalizer
+from ceeus_torchrl.models.presets import ENV_DIMS, TrainingPreset, training_preset
 from ceeus_torchrl.models.training import (
     TRAINING_PRESETS,
     EnsembleTrainer,
@@ -32,12 +35,14 @@ __all__: list[str] = [
     "EnsembleLinear",
     "EnsembleMLP",
     "EnsembleTrainer",
+    "EnsembleWorldModel",
     "GNNEnsemble",
     "GNNEnsembleNet",
     "MLPEnsemble",
     "MLPEnsembleNet",
     "RunningNormalizer",
     "TrainResult",
+    "TrainingPreset",
     "Transitions",
     "atomic_torch_save",
     "build_world_model",
@@ -46,4 +51,5 @@ __all__: list[str] = [
     "off_diagonal",
     "read_transitions",
     "save_world_model",
+    "training_preset",
 ]

@@ -1,21 +1,44 @@
-"""Shared machinery of the ensemble transition models (normalisers, layouts, deltas)."""
+"""Shared machinery of the ensemble transition models (normalisers, layouts, deltas).
+
+:class:`EnsembleDynamicsNet` is the base of the tensor-level nets and
+:class:`EnsembleWorldModel` the base of their TensorDict wrappers.
+"""
 
 from __future__ import annotations
 
 import abc
-from typing import Any
+import inspect
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import Any, ClassVar, TypeVar
 
 import torch
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models.normalizer import RunningNormalizer
+from ceeus_torchrl.models.presets import ENV_DIMS, training_preset
 
-__all__ = ["EnsembleDynamicsNet", "transition_in_keys"]
+__all__ = ["EnsembleDynamicsNet", "EnsembleWorldModel", "transition_in_keys"]
+
+_Model = TypeVar("_Model", bound="EnsembleWorldModel")
 
 
 def transition_in_keys(static_dim: int) -> list:
-    """The contract's ``in_keys`` of a transition model (static only when present)."""
+    """The contract's ``in_keys`` of a transition model (static only when present).
+
+    Args:
+        static_dim: static object feature size (0 for none).
+
+    Returns:
+        The agent and object observation keys, the static key when
+        ``static_dim > 0``, and the action key.
+
+    Examples:
+        >>> transition_in_keys(0)
+        [('agent', 'observation'), ('objects', 'observation'), 'action']
+    """
     keys: list = [AGENT_OBS, OBJECTS_OBS]
     if static_dim > 0:
         keys.append(OBJECTS_STATIC)
@@ -26,11 +49,13 @@ def transition_in_keys(static_dim: int) -> list:
 class EnsembleDynamicsNet(nn.Module, abc.ABC):
     """Base of the tensor-level transition nets: raw state in, raw next state out.
 
-    Holds the six normalisers of method.md §4 (agent, object-dynamic and
-    object-static inputs, action, agent-delta and object-delta targets; the
-    object ones pooled over objects) and the layout handling. Subclasses
-    implement :meth:`_core`, which maps normalised member-first inputs to
-    normalised deltas.
+    Holds the six normalisers (agent, object-dynamic and object-static
+    inputs, action, agent-delta and object-delta targets; the object ones
+    pooled over objects, see docs/method.md, "Normalisation and delta targets") and the layout handling.
+    Subclasses set :attr:`kind` (their preset name, see
+    :func:`~ceeus_torchrl.models.training_preset`) and implement
+    :meth:`_core`, which maps normalised member-first inputs to normalised
+    deltas.
 
     ``forward(agent, objects, [static,] action)`` takes the contract's
     imagination layout: agent ``[*B, E, d_agent]``, objects ``[*B, E, N, d_obj]``,
@@ -38,7 +63,20 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
     ``static_dim > 0``), action ``[*B, A]`` (shared by all members) or
     ``[*B, E, A]`` (per member). It returns the predicted next agent and
     object states in the same layout.
+
+    Examples:
+        >>> import torch
+        >>> from ceeus_torchrl.models import GNNEnsembleNet
+        >>> net = GNNEnsembleNet(agent_dim=4, object_dim=6, action_dim=2, hidden=8)
+        >>> isinstance(net, EnsembleDynamicsNet), net.kind
+        (True, 'gnn')
+        >>> g, x = net(torch.zeros(3, 5, 4), torch.zeros(3, 5, 2, 6), torch.zeros(3, 2))
+        >>> g.shape, x.shape
+        (torch.Size([3, 5, 4]), torch.Size([3, 5, 2, 6]))
     """
+
+    kind: ClassVar[str]
+    """Model kind of the presets: ``"gnn"`` or ``"mlp"``."""
 
     def __init__(
         self,
@@ -245,3 +283,87 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
             next_g.view(e, *batch, da).movedim(0, -2),
             next_x.view(e, *batch, n, do).movedim(0, -3),
         )
+
+
+class _NetSignature:
+    """``__signature__`` of a wrapper class: its net's constructor signature.
+
+    :class:`EnsembleWorldModel` forwards ``*args, **kwargs`` to the net, so
+    without this ``help()`` and ``inspect.signature`` would show only those.
+    Instances get an ``AttributeError``: their call signature is the module's.
+    """
+
+    def __get__(self, obj: object, owner: type) -> inspect.Signature:
+        net_class = getattr(owner, "net_class", None)
+        if obj is not None or net_class is None:
+            raise AttributeError("__signature__")
+        return inspect.signature(net_class)
+
+
+class EnsembleWorldModel(TensorDictModule):
+    """Base of the TensorDict wrappers of the transition nets.
+
+    A subclass names its :class:`EnsembleDynamicsNet` in :attr:`net_class`.
+    The constructor takes the net's arguments (the class's signature is the
+    net's), builds the net (:attr:`module`) and wraps it with the contract's
+    keys: it reads :func:`transition_in_keys` and writes the predicted next
+    agent and object states over ``("agent", "observation")`` and
+    ``("objects", "observation")``.
+
+    Examples:
+        >>> import inspect
+        >>> from ceeus_torchrl.models import GNNEnsemble
+        >>> issubclass(GNNEnsemble, EnsembleWorldModel)
+        True
+        >>> list(inspect.signature(GNNEnsemble).parameters)[:3]
+        ['agent_dim', 'object_dim', 'action_dim']
+        >>> model = GNNEnsemble.preset("playground", ensemble_size=3)
+        >>> model.config["hidden"], model.ensemble_size
+        (64, 3)
+    """
+
+    net_class: ClassVar[type[EnsembleDynamicsNet]]
+    """The tensor-level net the wrapper builds."""
+
+    preset_defaults: ClassVar[Mapping[str, Any]] = MappingProxyType({})
+    """Constructor arguments of :meth:`preset` beyond the environment's sizes."""
+
+    __signature__ = _NetSignature()
+
+    module: EnsembleDynamicsNet
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        net = self.net_class(*args, **kwargs)
+        super().__init__(
+            net,
+            in_keys=transition_in_keys(net.static_dim),
+            out_keys=[AGENT_OBS, OBJECTS_OBS],
+        )
+
+    @classmethod
+    def preset(cls: type[_Model], env: str, **overrides: Any) -> _Model:
+        """The paper's model for ``env``.
+
+        Args:
+            env: ``"playground"`` or ``"construction"``.
+            **overrides: any constructor argument; they replace the
+                environment's sizes (:data:`~ceeus_torchrl.models.ENV_DIMS`),
+                :attr:`preset_defaults` and the paper width
+                (``training_preset(env, kind).hidden``).
+
+        Returns:
+            A freshly initialised model.
+        """
+        hidden = training_preset(env, cls.net_class.kind).hidden
+        kwargs = {**ENV_DIMS[env], **cls.preset_defaults, "hidden": hidden}
+        return cls(**{**kwargs, **overrides})
+
+    @property
+    def ensemble_size(self) -> int:
+        """Number of members ``E``."""
+        return self.module.ensemble_size
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """Architecture config (``"class"`` plus constructor arguments), a copy."""
+        return dict(self.module.config)

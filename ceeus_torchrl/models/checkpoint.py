@@ -99,8 +99,10 @@ def load_world_model(
     trainer: EnsembleTrainer | None = None,
     *,
     map_location: str | torch.device | None = "cpu",
+    env: str | None = None,
+    num_objects: int | None = None,
 ) -> GNNEnsemble | MLPEnsemble:
-    """Load a checkpoint written by :func:`save_world_model`.
+    """Load a checkpoint written by :func:`save_world_model`, checking what it is for.
 
     Args:
         path: the checkpoint file.
@@ -109,14 +111,34 @@ def load_world_model(
             builds one from the saved config.
         trainer: optionally a trainer (of ``model``) to restore.
         map_location: as for ``torch.load``.
+        env: the env the model will be used in (``"playground"`` /
+            ``"construction"``); ``ValueError`` when the checkpoint records
+            another one (its ``extra["env"]``).
+        num_objects: the object count it will see; ``ValueError`` for a model
+            with a fixed count (the MLP baseline) that differs.
 
     Returns:
         The loaded model. The checkpoint's ``extra`` dict is its ``checkpoint_extra`` attribute.
+
+    Raises:
+        ValueError: on a corrupt or foreign file, or a model unfit for ``env`` / ``num_objects``.
     """
-    payload = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise ValueError(f"{path}: cannot be read (corrupt or not a checkpoint): {err}") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a ceeus_torchrl world-model checkpoint")
     config = payload["config"]
+    saved_env = payload.get("extra", {}).get("env")
+    if env is not None and saved_env != env:
+        raise ValueError(f"{path} holds a model trained in {saved_env!r}, not in {env!r}")
+    fixed = config.get("num_objects")
+    if num_objects is not None and fixed is not None and fixed != num_objects:
+        raise ValueError(
+            f"the {config['class']} in {path} handles exactly {fixed} objects (its "
+            f"free-play count), not {num_objects}; other counts need the GNN model"
+        )
     if model is None:
         model = build_world_model(config)
     else:

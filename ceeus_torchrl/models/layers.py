@@ -20,6 +20,7 @@ __all__ = [
     "EnsembleMLP",
     "add_bias_bmm",
     "ensemble_init_",
+    "off_diagonal",
 ]
 
 INIT_MODES = ("truncated_normal", "original_untruncated")
@@ -34,7 +35,7 @@ def ensemble_init_(
     Each member gets ``N(0, s^2)`` with ``s = 1 / (2 sqrt(fan_in))``.
     ``"truncated_normal"`` (default, the paper) redraws values beyond ``2 s``;
     ``"original_untruncated"`` reproduces the original code, whose truncation
-    never took effect (method.md D10).
+    never took effect (docs/deviations.md D10).
 
     Args:
         weight: tensor of shape ``[E, fan_in, fan_out]``.
@@ -72,6 +73,35 @@ def add_bias_bmm(
     if torch.compiler.is_compiling():
         return torch.bmm(x, weight) + bias
     return torch.baddbmm(bias, x, weight)
+
+
+def off_diagonal(t: torch.Tensor) -> torch.Tensor:
+    """Entries ``(i, j), j != i`` of a ``[..., N, N, F]`` square as ``[..., N, N - 1, F]``.
+
+    Row ``i`` holds the pairs whose first index is ``i``, in increasing ``j``:
+    entry ``k`` is ``j = k + (k >= i)``, a choice between two shifted slices
+    of the row. There is no index gather or index arithmetic, so a compiled
+    kernel vectorises it, and a broadcast (expanded) square is read without
+    being materialised. The dense GNN uses it for its edges (no self-loops).
+
+    Args:
+        t: a ``[..., N, N, F]`` tensor.
+
+    Returns:
+        The ``[..., N, N - 1, F]`` off-diagonal entries, row by row.
+
+    Examples:
+        >>> off_diagonal(torch.arange(9).view(3, 3, 1)).squeeze(-1)
+        tensor([[1, 2],
+                [3, 5],
+                [6, 7]])
+    """
+    *_, n, n2, _ = t.shape
+    if n != n2:
+        raise ValueError(f"expected a [..., N, N, F] square, got {tuple(t.shape)}")
+    k = torch.arange(n - 1, device=t.device)
+    upper = (k.unsqueeze(0) >= torch.arange(n, device=t.device).unsqueeze(1)).unsqueeze(-1)
+    return torch.where(upper, t[..., 1:, :], t[..., :-1, :])
 
 
 class EnsembleLinear(nn.Module):

@@ -1,20 +1,17 @@
-"""Unstructured MLP ensemble baseline on the flattened state (method.md §11.1)."""
+"""Unstructured MLP ensemble baseline on the flattened state (the paper's MLP + iCEM)."""
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import Any, ClassVar
 
 import torch
-from tensordict.nn import TensorDictModule
 
-from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
-from ceeus_torchrl.models._base import EnsembleDynamicsNet, transition_in_keys
-from ceeus_torchrl.models.gnn import ENV_DIMS
+from ceeus_torchrl.models._base import EnsembleDynamicsNet, EnsembleWorldModel
 from ceeus_torchrl.models.layers import EnsembleMLP
 
 __all__ = ["MLPEnsemble", "MLPEnsembleNet"]
-
-_MLP_HIDDEN = {"playground": 128, "construction": 256}
 
 
 class MLPEnsembleNet(EnsembleDynamicsNet):
@@ -24,7 +21,16 @@ class MLPEnsembleNet(EnsembleDynamicsNet):
     dynamic and static states (flattened in object order) and the action; the
     output is the normalised deltas of the agent and all objects. The object
     count is fixed at construction. See :class:`MLPEnsemble` for the arguments.
+
+    Examples:
+        >>> import torch
+        >>> net = MLPEnsembleNet(agent_dim=4, object_dim=6, action_dim=2, num_objects=3, hidden=16)
+        >>> g, x = net(torch.randn(8, 5, 4), torch.randn(8, 5, 3, 6), torch.randn(8, 2))
+        >>> g.shape, x.shape
+        (torch.Size([8, 5, 4]), torch.Size([8, 5, 3, 6]))
     """
+
+    kind: ClassVar[str] = "mlp"
 
     def __init__(
         self,
@@ -110,12 +116,14 @@ class MLPEnsembleNet(EnsembleDynamicsNet):
         )
 
 
-class MLPEnsemble(TensorDictModule):
+class MLPEnsemble(EnsembleWorldModel):
     """Unstructured ensemble baseline with the same keys as :class:`GNNEnsemble`.
 
     Paper Table S7: 3 hidden layers of 256 (PLAYGROUND 128), SiLU, no
     LayerNorm, with the same normalisation, delta targets and initialisation
-    as the GNN. Only works for the object count it was built for.
+    as the GNN. Only works for the object count it was built for
+    (:meth:`preset`: 4 unless overridden). The inner :attr:`module` is an
+    :class:`MLPEnsembleNet` built from the same arguments.
 
     Args:
         agent_dim: agent state size.
@@ -138,70 +146,16 @@ class MLPEnsemble(TensorDictModule):
         >>> agent, objects = model.module(torch.randn(8, 5, 4), torch.randn(8, 5, 3, 6), torch.randn(8, 2))
         >>> objects.shape
         torch.Size([8, 5, 3, 6])
+        >>> model = MLPEnsemble.preset("playground")
+        >>> model.num_objects, model.config["hidden"]
+        (4, 128)
     """
 
-    def __init__(
-        self,
-        agent_dim: int,
-        object_dim: int,
-        action_dim: int,
-        num_objects: int,
-        static_dim: int = 0,
-        hidden: int = 256,
-        num_layers: int = 3,
-        ensemble_size: int = 5,
-        *,
-        activation: str = "silu",
-        layer_norm: bool = False,
-        init: str = "truncated_normal",
-        normalizer_count_init: int = 0,
-        normalizer_ddof: int = 0,
-    ) -> None:
-        net = MLPEnsembleNet(
-            agent_dim,
-            object_dim,
-            action_dim,
-            num_objects,
-            static_dim,
-            hidden,
-            num_layers,
-            ensemble_size,
-            activation=activation,
-            layer_norm=layer_norm,
-            init=init,
-            normalizer_count_init=normalizer_count_init,
-            normalizer_ddof=normalizer_ddof,
-        )
-        super().__init__(
-            net,
-            in_keys=transition_in_keys(static_dim),
-            out_keys=[AGENT_OBS, OBJECTS_OBS],
-        )
-
-    @classmethod
-    def preset(cls, env: str, num_objects: int = 4, **overrides: Any) -> MLPEnsemble:
-        """The paper's baseline for ``env`` (hidden 128 PLAYGROUND, 256 CONSTRUCTION)."""
-        if env not in ENV_DIMS:
-            raise ValueError(f"env must be one of {sorted(ENV_DIMS)}, got {env!r}")
-        kwargs: dict[str, Any] = {
-            **ENV_DIMS[env],
-            "num_objects": num_objects,
-            "hidden": _MLP_HIDDEN[env],
-        }
-        kwargs.update(overrides)
-        return cls(**kwargs)
-
-    @property
-    def ensemble_size(self) -> int:
-        """Number of members ``E``."""
-        return self.module.ensemble_size
+    net_class = MLPEnsembleNet
+    preset_defaults: ClassVar[Mapping[str, Any]] = MappingProxyType({"num_objects": 4})
+    module: MLPEnsembleNet
 
     @property
     def num_objects(self) -> int:
         """The fixed object count."""
         return self.module.num_objects
-
-    @property
-    def config(self) -> dict[str, Any]:
-        """Architecture config (``"class"`` plus constructor arguments)."""
-        return dict(self.module.config)

@@ -24,7 +24,7 @@ class RunningNormalizer(nn.Module):
     Args:
         dim: number of features (last dim of the data).
         count_init: phantom zero samples the statistics start with. The
-            original PLAYGROUND normaliser starts its count at 1 (method.md
+            original PLAYGROUND normaliser starts its count at 1 (docs/deviations.md
             D20): ``count_init=1`` with ``ddof=0`` reproduces it.
         ddof: delta degrees of freedom of the std (0: population, 1: unbiased,
             as the original CONSTRUCTION full-buffer recompute).

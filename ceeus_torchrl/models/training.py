@@ -1,4 +1,7 @@
-"""Fitting an ensemble world model on a replay buffer of real transitions (method.md §5).
+"""Fitting an ensemble world model on a replay buffer of real transitions.
+
+See docs/method.md, "Training", for the training scheme; the paper's settings are in
+:mod:`ceeus_torchrl.models.presets`.
 
 **Transition layout** (TorchRL collector layout): every item of the buffer is
 one real transition with root entries ``("agent", "observation")``,
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 import torch
@@ -24,6 +28,12 @@ from torchrl.data import ReplayBuffer
 
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models._base import EnsembleDynamicsNet
+from ceeus_torchrl.models.presets import (
+    ENV_DIMS,
+    MODEL_KINDS,
+    NORMALIZER_MODES,
+    training_preset,
+)
 
 __all__ = [
     "TRAINING_PRESETS",
@@ -33,35 +43,17 @@ __all__ = [
     "read_transitions",
 ]
 
-TRAINING_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
-    ("gnn", "playground"): {
-        "lr": 1e-4,
-        "weight_decay": 5e-5,
-        "batch_size": 125,
-        "epochs": 25,
-    },
-    ("gnn", "construction"): {
-        "lr": 1e-5,
-        "weight_decay": 1e-3,
-        "batch_size": 125,
-        "epochs": 25,
-    },
-    ("mlp", "playground"): {
-        "lr": 1e-4,
-        "weight_decay": 5e-5,
-        "batch_size": 128,
-        "epochs": 50,
-    },
-    ("mlp", "construction"): {
-        "lr": 1e-4,
-        "weight_decay": 5e-5,
-        "batch_size": 256,
-        "epochs": 50,
-    },
-}
-"""Paper settings (Tables S2/S7) keyed by ``(model kind, env)``; Adam eps is 1e-4 throughout."""
+TRAINING_PRESETS: Mapping[tuple[str, str], dict[str, Any]] = MappingProxyType(
+    {
+        (kind, env): training_preset(env, kind).trainer_kwargs()
+        for kind in MODEL_KINDS
+        for env in ENV_DIMS
+    }
+)
+"""The :class:`EnsembleTrainer` arguments of :func:`training_preset`, keyed ``(kind, env)``.
 
-NORMALIZER_MODES = ("running", "full_buffer")
+Read-only and derived from the presets; kept for older callers.
+"""
 
 
 @dataclass
@@ -204,14 +196,17 @@ class EnsembleTrainer:
     Args:
         model: a :class:`~ceeus_torchrl.models.GNNEnsemble` or
             :class:`~ceeus_torchrl.models.MLPEnsemble` (or its ``.module``).
-        lr: learning rate (PLAYGROUND 1e-4, CONSTRUCTION 1e-5).
-        weight_decay: coupled L2 weight decay (PLAYGROUND 5e-5, CONSTRUCTION 1e-3).
+        lr: learning rate.
+        weight_decay: coupled L2 weight decay.
         batch_size: transitions per member per step.
         epochs: epochs per :meth:`fit` call.
         adam_eps: Adam epsilon.
         normalizer_mode: ``"running"`` (exact running statistics; needs an
             append-only buffer) or ``"full_buffer"``.
         seed: seed of the trainer's own shuffling generator.
+
+    The defaults are the GNN's PLAYGROUND settings; :meth:`preset` takes the
+    paper's for any model and environment (:func:`training_preset`).
 
     Examples:
         >>> import torch
@@ -279,18 +274,27 @@ class EnsembleTrainer:
     def preset(cls, model: nn.Module, env: str, **overrides: Any) -> EnsembleTrainer:
         """A trainer with the paper's settings for ``model``'s kind on ``env``.
 
+        All of :meth:`TrainingPreset.trainer_kwargs
+        <ceeus_torchrl.models.TrainingPreset.trainer_kwargs>` are applied,
+        the normaliser mode included.
+
         Args:
             model: the ensemble to train (its class picks ``"gnn"`` or ``"mlp"``).
             env: ``"playground"`` or ``"construction"``.
             **overrides: any constructor argument.
+
+        Returns:
+            The trainer.
+
+        Examples:
+            >>> from ceeus_torchrl.models import GNNEnsemble
+            >>> model = GNNEnsemble.preset("construction", hidden=8)
+            >>> trainer = EnsembleTrainer.preset(model, "construction", epochs=1)
+            >>> trainer.normalizer_mode, trainer.hparams["lr"], trainer.epochs
+            ('full_buffer', 1e-05, 1)
         """
-        kind = _net(model).config.get("class", "").replace("Ensemble", "").lower()
-        key = (kind, env)
-        if key not in TRAINING_PRESETS:
-            raise ValueError(
-                f"no training preset for {key}; known: {sorted(TRAINING_PRESETS)}"
-            )
-        return cls(model, **{**TRAINING_PRESETS[key], **overrides})
+        preset = training_preset(env, getattr(_net(model), "kind", None))
+        return cls(model, **{**preset.trainer_kwargs(), **overrides})
 
     @property
     def device(self) -> torch.device:

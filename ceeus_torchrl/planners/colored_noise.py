@@ -7,7 +7,7 @@ sequences. The generator follows the Timmer–König method (random Fourier
 coefficients with amplitudes ``f^(-beta/2)``, inverse real FFT), generated
 directly on the requested device from a ``torch.Generator``.
 
-Normalisation (``method.md`` §7.2): ``"original"`` divides by the theoretical
+Normalisation (docs/method.md, "Colored noise"): ``"original"`` divides by the theoretical
 standard deviation *without* the DC term, as the CEE-US code (and the
 ``colorednoise`` package it ports) does; at ``beta = 3.5`` and a horizon of 30
 the per-step std is then about 1.2, not 1. ``"unit"`` divides by the exact
@@ -41,18 +41,14 @@ _NORMALIZATIONS = ("original", "unit")
 def _spectrum_scale(
     beta: float,
     horizon: int,
-    fmin: float,
     device: torch.device | None,
     dtype: torch.dtype,
     normalization: str,
 ) -> tuple[torch.Tensor, float]:
     """Per-frequency amplitudes ``f^(-beta/2)`` and the normalising std."""
     freqs = torch.fft.rfftfreq(horizon, dtype=torch.float64)
-    fmin = max(float(fmin), 1.0 / horizon)
-    # Clamp frequencies below fmin (the DC term among them) to the lowest allowed one.
-    below = int((freqs < fmin).sum())
-    if 0 < below < freqs.numel():
-        freqs[:below] = freqs[below]
+    # The DC term gets the amplitude of the lowest frequency, 1/T.
+    freqs[0] = freqs[1]
     amp = freqs.pow(-beta / 2.0)
     even = horizon % 2 == 0
     if normalization == "original":
@@ -79,7 +75,6 @@ def colored_noise(
     beta: float,
     size: Sequence[int] | torch.Size,
     *,
-    fmin: float = 0.0,
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
@@ -91,8 +86,6 @@ def colored_noise(
         beta: spectral exponent (0 white, 1 pink, 2 brown; CEE-US uses 3.5,
             Throwing 2.0). Must be ``>= 0``.
         size: output shape; the last entry is the number of time steps.
-        fmin: low-frequency cut-off, in ``(0, 0.5]`` or 0; frequencies below
-            ``max(fmin, 1/T)`` get the amplitude of that frequency.
         generator: random generator (its device must match ``device``).
         device: device of the output (defaults to the generator's device).
         dtype: floating dtype of the output.
@@ -103,8 +96,8 @@ def colored_noise(
         A tensor of shape ``size``.
 
     Raises:
-        ValueError: on a negative ``beta``, an empty time axis, ``fmin`` outside
-            ``[0, 0.5]`` or an unknown normalisation.
+        ValueError: on a negative ``beta``, an empty time axis or an unknown
+            normalisation.
     """
     size = tuple(int(s) for s in size)
     if len(size) == 0 or size[-1] < 1:
@@ -113,8 +106,6 @@ def colored_noise(
         )
     if beta < 0:
         raise ValueError(f"colored_noise: beta must be >= 0, got {beta}")
-    if not 0.0 <= fmin <= 0.5:
-        raise ValueError(f"colored_noise: fmin must lie in [0, 0.5], got {fmin}")
     if normalization not in _NORMALIZATIONS:
         raise ValueError(
             f"colored_noise: unknown normalization {normalization!r}; "
@@ -125,7 +116,7 @@ def colored_noise(
     horizon = size[-1]
     if horizon == 1:
         return torch.randn(size, generator=generator, device=device, dtype=dtype)
-    amp, sigma = _spectrum_scale(beta, horizon, fmin, device, dtype, normalization)
+    amp, sigma = _spectrum_scale(beta, horizon, device, dtype, normalization)
     nfreq = amp.numel()
     coeff_shape = (*size[:-1], nfreq)
     real = torch.randn(coeff_shape, generator=generator, device=device, dtype=dtype)

@@ -2,7 +2,7 @@
 
 At every imagined step the reward is the spread of the ensemble members'
 predicted next states, summed over state dims and objects
-(``method.md`` §6). The default is the original code's: the unbiased standard
+(docs/method.md, "Intrinsic reward"). The default is the original code's: the unbiased standard
 deviation over members, in raw (unnormalised) units. Static and goal features
 are identical across members and contribute nothing, so only the agent and the
 object dynamic states are read.

@@ -1,0 +1,132 @@
+"""The paper's environment sizes and per-model settings, in one place.
+
+Model widths and training settings are those of the CEE-US paper (Tables S2
+and S7), per environment and per model kind (``"gnn"`` or ``"mlp"``).
+:meth:`GNNEnsemble.preset <ceeus_torchrl.models.GNNEnsemble.preset>`,
+:meth:`MLPEnsemble.preset <ceeus_torchrl.models.MLPEnsemble.preset>` and
+:meth:`EnsembleTrainer.preset <ceeus_torchrl.models.EnsembleTrainer.preset>`
+read them from here, and so can a recipe (see :func:`training_preset`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+__all__ = ["ENV_DIMS", "MODEL_KINDS", "NORMALIZER_MODES", "TrainingPreset", "training_preset"]
+
+ENV_DIMS: dict[str, dict[str, int]] = {
+    "playground": {"agent_dim": 4, "object_dim": 6, "static_dim": 3, "action_dim": 2},
+    "construction": {
+        "agent_dim": 10,
+        "object_dim": 12,
+        "static_dim": 0,
+        "action_dim": 4,
+    },
+}
+"""State/action sizes of the two environments (CONTRACT keys table)."""
+
+MODEL_KINDS = ("gnn", "mlp")
+"""The model kinds with presets: the GNN ensemble and the unstructured MLP baseline."""
+
+NORMALIZER_MODES = ("running", "full_buffer")
+"""How :class:`~ceeus_torchrl.models.EnsembleTrainer` refreshes the normalisers."""
+
+
+@dataclass(frozen=True)
+class TrainingPreset:
+    """The paper's width and training settings of one model kind on one environment.
+
+    Attributes:
+        hidden: hidden width of the model.
+        lr: Adam learning rate.
+        weight_decay: coupled L2 weight decay.
+        batch_size: transitions per member per gradient step.
+        epochs: epochs per training call.
+        normalizer_mode: ``"running"`` or ``"full_buffer"`` (see
+            :class:`~ceeus_torchrl.models.EnsembleTrainer`).
+        adam_eps: Adam epsilon.
+
+    Examples:
+        >>> preset = training_preset("construction", "gnn")
+        >>> preset.hidden, preset.normalizer_mode
+        (128, 'full_buffer')
+        >>> sorted(preset.trainer_kwargs())
+        ['adam_eps', 'batch_size', 'epochs', 'lr', 'normalizer_mode', 'weight_decay']
+    """
+
+    hidden: int
+    lr: float
+    weight_decay: float
+    batch_size: int
+    epochs: int
+    normalizer_mode: str
+    adam_eps: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.normalizer_mode not in NORMALIZER_MODES:
+            raise ValueError(
+                f"normalizer_mode must be one of {NORMALIZER_MODES}, "
+                f"got {self.normalizer_mode!r}"
+            )
+
+    def trainer_kwargs(self) -> dict[str, Any]:
+        """The :class:`~ceeus_torchrl.models.EnsembleTrainer` keyword arguments.
+
+        Returns:
+            Every field but ``hidden`` (which sizes the model, not the trainer).
+
+        Examples:
+            >>> training_preset("playground", "mlp").trainer_kwargs()["batch_size"]
+            128
+        """
+        kwargs = dataclasses.asdict(self)
+        del kwargs["hidden"]
+        return kwargs
+
+
+_PRESETS = MappingProxyType(
+    {
+        ("gnn", "playground"): TrainingPreset(
+            hidden=64, lr=1e-4, weight_decay=5e-5, batch_size=125, epochs=25,
+            normalizer_mode="running",
+        ),
+        ("gnn", "construction"): TrainingPreset(
+            hidden=128, lr=1e-5, weight_decay=1e-3, batch_size=125, epochs=25,
+            normalizer_mode="full_buffer",
+        ),
+        ("mlp", "playground"): TrainingPreset(
+            hidden=128, lr=1e-4, weight_decay=5e-5, batch_size=128, epochs=50,
+            normalizer_mode="running",
+        ),
+        ("mlp", "construction"): TrainingPreset(
+            hidden=256, lr=1e-4, weight_decay=5e-5, batch_size=256, epochs=50,
+            normalizer_mode="full_buffer",
+        ),
+    }
+)
+
+
+def training_preset(env: str, model: str = "gnn") -> TrainingPreset:
+    """The paper's settings of model kind ``model`` on ``env``.
+
+    Args:
+        env: ``"playground"`` or ``"construction"``.
+        model: ``"gnn"`` (CEE-US) or ``"mlp"`` (the unstructured baseline).
+
+    Returns:
+        The frozen :class:`TrainingPreset`; ``dataclasses.asdict`` gives a dict.
+
+    Examples:
+        >>> training_preset("playground").lr
+        0.0001
+        >>> training_preset("construction", "mlp").hidden
+        256
+    """
+    if env not in ENV_DIMS:
+        raise ValueError(f"env must be one of {sorted(ENV_DIMS)}, got {env!r}")
+    if model not in MODEL_KINDS:
+        raise ValueError(f"model must be one of {MODEL_KINDS}, got {model!r}")
+    return _PRESETS[model, env]

@@ -1,0 +1,28 @@
+"""The task registry: one file per task, each declaring everything that defines it.
+
+PLAYGROUND: ``free_play``, ``push``. CONSTRUCTION: ``free_play``, ``stack``,
+``multitower``, ``pick_and_place``, ``throw``, ``flip``. Envs, the task-reward
+module, metrics and recipes all read from here. Every module of this package
+is imported here, so a task file dropped into it is registered (and offered
+by the recipes); a task defined elsewhere is registered when its module is
+imported. See the README, "Add your own task".
+
+Examples:
+    >>> from ceeus_torchrl.tasks import get_task, task_names
+    >>> sorted(task_names("construction"))
+    ['flip', 'free_play', 'multitower', 'pick_and_place', 'stack', 'throw']
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+from ceeus_torchrl.tasks.base import Task, get_task, register_task, task_names
+
+# Importing a task file registers its task.
+for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+    if _module not in ("base", "blocks"):
+        importlib.import_module(f"{__name__}.{_module}")
+
+__all__ = ["Task", "get_task", "register_task", "task_names"]
