@@ -1,4 +1,4 @@
-"""Tests of ConstructionEnv, the Fetch asset loading and the construction rewards."""
+"""Tests of ConstructionEnv, the Fetch asset loading and the construction task rewards."""
 
 from __future__ import annotations
 
@@ -16,14 +16,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from ceeus_torchrl.envs import ConstructionEnv
-from ceeus_torchrl.envs.construction import (
-    DEFAULT_EPISODE_STEPS,
-    MANIPULABILITY_RADIUS,
-    ORIGINAL_GRIPPER_INIT,
-    ROBOT_BASE_XY,
-    TASKS,
-    mat2euler,
-)
+from ceeus_torchrl.envs.construction import ORIGINAL_GRIPPER_INIT, mat2euler
 from ceeus_torchrl.envs.fetch_assets import (
     BASE_BODIES_WITHOUT_CONTACT,
     construction_scene_xml,
@@ -36,17 +29,22 @@ from ceeus_torchrl.keys import (
     OBJECTS_OBS,
     OBJECTS_STATIC,
 )
-from ceeus_torchrl.rewards import (
-    flip_reward,
-    flip_success,
-    num_solved_blocks,
+from ceeus_torchrl.tasks import get_task, task_names
+from ceeus_torchrl.tasks.flip import flip_reward, flip_success
+from ceeus_torchrl.tasks.pick_and_place import (
     pick_and_place_reward,
     pick_and_place_success,
-    stack_reward,
-    stack_success,
+)
+from ceeus_torchrl.tasks.stack import num_solved_blocks, stack_reward, stack_success
+from ceeus_torchrl.tasks.throw import (
+    MANIPULABILITY_RADIUS,
+    ROBOT_BASE_XY,
     throw_reward,
     throw_success,
 )
+
+TASKS = ("free_play", "stack", "multitower", "pick_and_place", "throw", "flip")
+"""The built-in CONSTRUCTION tasks."""
 
 H = 0.4246  # resting block-centre z
 
@@ -80,6 +78,7 @@ def _objects(positions, eulers=None) -> torch.Tensor:
 # ----------------------------------------------------------------- layout
 @pytest.mark.parametrize("n", [1, 4, 6])
 def test_keys_and_dimensions(n):
+    """Model sizes, observation keys and shapes for 1, 4 and 6 blocks."""
     env = ConstructionEnv(num_blocks=n, task="stack", seed=0)
     assert (
         env.model.nq == 15 + 7 * n and env.model.nv == 15 + 6 * n and env.model.nu == 2
@@ -99,6 +98,7 @@ def test_keys_and_dimensions(n):
 
 
 def test_free_play_has_no_goal_and_zero_reward():
+    """Free play: four blocks, 100 steps, no goal, zero reward and success."""
     env = ConstructionEnv(task="free_play", seed=0)
     assert env.max_episode_steps == 100 and env.num_objects == 4
     td = env.rollout(4)
@@ -109,7 +109,8 @@ def test_free_play_has_no_goal_and_zero_reward():
 
 
 def test_default_episode_lengths_and_truncation():
-    assert DEFAULT_EPISODE_STEPS == {
+    """Each task's episode length is the env default, and episodes truncate there."""
+    expected = {
         "free_play": 100,
         "stack": 600,
         "multitower": 600,
@@ -117,12 +118,19 @@ def test_default_episode_lengths_and_truncation():
         "throw": 200,
         "flip": 500,
     }
+    assert set(expected) <= set(task_names("construction"))
+    for task, steps in expected.items():
+        for n in (1, 4, 8):
+            assert get_task("construction", task).episode_length(n) == steps
+        env = ConstructionEnv(num_blocks=2, task=task, seed=0, backend="simple")
+        assert env.max_episode_steps == steps
     env = ConstructionEnv(num_blocks=1, task="throw", max_episode_steps=3, seed=0)
     td = env.rollout(10, break_when_any_done=True)
     assert td.shape == (3,) and bool(td["next", "truncated"][-1])
 
 
 def test_scene_assets_and_porting_fixes():
+    """The Fetch assets load from the package cache with the MuJoCo porting fixes applied."""
     assets = fetch_assets()
     xml = construction_scene_xml(2)
     assert f'file="{assets.robot_xml}"' in xml and f'file="{assets.shared_xml}"' in xml
@@ -153,6 +161,7 @@ def test_scene_assets_and_porting_fixes():
 
 
 def test_one_time_setup_matches_reference():
+    """The one-time setup puts the gripper and blocks where the original does."""
     env = ConstructionEnv(num_blocks=4, seed=0)
     # Hard-coded MuJoCo 2.0 value of the original, within 5 mm.
     assert (
@@ -177,6 +186,7 @@ def test_one_time_setup_matches_reference():
 
 
 def test_reset_distribution():
+    """Blocks reset within 0.15 of the gripper, 0.1 from it and 0.06 apart, at rest."""
     env = ConstructionEnv(num_blocks=6, task="free_play", seed=3)
     g = env.initial_gripper_pos
     for _ in range(5):
@@ -192,6 +202,7 @@ def test_reset_distribution():
 
 
 def test_seeding_reproduces_resets_goals_and_trajectories():
+    """The same seed reproduces resets, goals and trajectories; set_seed restarts the stream."""
     def run(env):
         td = env.reset()
         out = [td[OBJECTS_OBS].clone(), td[OBJECTS_GOAL].clone()]
@@ -213,6 +224,7 @@ def test_seeding_reproduces_resets_goals_and_trajectories():
 
 # ----------------------------------------------------------------- action
 def test_gripper_moves_about_3cm_per_step_and_fingers_respond():
+    """Full actions move the gripper about 3 cm per step and open or close the fingers."""
     env = ConstructionEnv(num_blocks=1, task="free_play", seed=0)
     td = env.reset()
     for axis, sign in ((0, 1.0), (1, -1.0), (2, 1.0)):
@@ -234,6 +246,7 @@ def test_gripper_moves_about_3cm_per_step_and_fingers_respond():
 
 
 def test_observation_velocities_are_scaled_by_dt():
+    """Observed velocities are multiplied by dt."""
     env = ConstructionEnv(num_blocks=1, task="free_play", seed=0)
     td = env.reset()
     prev = td[AGENT_OBS][:3].clone()
@@ -245,6 +258,7 @@ def test_observation_velocities_are_scaled_by_dt():
 
 
 def test_mat2euler_matches_intrinsic_xyz():
+    """mat2euler gives intrinsic XYZ angles as scipy does."""
     rng = np.random.default_rng(0)
     for _ in range(20):
         a, b, c = rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)
@@ -269,6 +283,7 @@ def test_mat2euler_matches_intrinsic_xyz():
 
 # ----------------------------------------------------------------- goals
 def test_goal_sampling_per_task():
+    """Stack, multitower, throw, flip and pick & place goals follow their samplers' geometry."""
     for seed in range(4):
         env = ConstructionEnv(num_blocks=4, task="stack", seed=seed)
         env.reset()
@@ -319,6 +334,7 @@ def test_goal_sampling_per_task():
 
 # ----------------------------------------------------------------- rewards
 def test_stack_reward_and_success_on_a_built_tower():
+    """Stack reward and success on built towers, including the D17 shaping mask."""
     goal = torch.tensor([[1.3, 0.7, H], [1.3, 0.7, H + 0.05], [1.3, 0.7, H + 0.1]])
     objects = _objects(goal)
     agent = torch.zeros(10)
@@ -342,6 +358,7 @@ def test_stack_reward_and_success_on_a_built_tower():
 
 
 def test_pick_and_place_reward_and_success():
+    """Pick & place reward -sum max(d, 0.025) and success at 0.05."""
     goal = torch.tensor([[1.3, 0.7, H], [1.2, 0.8, H + 0.2]])
     objects = _objects(goal + torch.tensor([[0.01, 0.0, 0.0], [0.0, 0.04, 0.0]]))
     assert float(pick_and_place_reward(objects, goal)) == pytest.approx(
@@ -353,6 +370,7 @@ def test_pick_and_place_reward_and_success():
 
 
 def test_throw_reward_forms_and_success_in_a_goal_site():
+    """Throw reward in both forms and success inside the 0.2 x 0.2 site."""
     goal = torch.tensor([[1.6, 0.9, H], [1.5, 0.3, H]])
     objects = _objects([[1.6 + 0.09, 0.9 - 0.05, H], [1.2, 0.3, H]])
     assert float(throw_success(objects, goal)) == 0.5
@@ -370,6 +388,7 @@ def test_throw_reward_forms_and_success_in_a_goal_site():
 
 
 def test_flip_reward_and_success_on_a_flipped_block():
+    """Flip success counts only +90 deg; reward has the initial-gripper shaping."""
     goal = torch.tensor([[math.pi / 2, 0, 0]] * 3)
     objects = _objects(
         torch.zeros(3, 3),
@@ -385,6 +404,7 @@ def test_flip_reward_and_success_on_a_flipped_block():
 
 
 def test_reward_functions_broadcast_over_leading_dims():
+    """The block reward and success functions broadcast and reject bad shapes."""
     B, E, N = 5, 3, 4
     objects = torch.randn(B, E, N, 12)
     agent = torch.randn(B, E, 10)
@@ -410,6 +430,7 @@ def test_reward_functions_broadcast_over_leading_dims():
 
 # ------------------------------------------------ env success on built states
 def test_env_stack_success_needs_a_stable_tower():
+    """Env stack success needs the tower in place on more than stable_steps steps."""
     env = ConstructionEnv(num_blocks=2, task="stack", seed=1)
     env.reset()
     _set_blocks(env, env.goal)
@@ -429,6 +450,7 @@ def test_env_stack_success_needs_a_stable_tower():
 
 
 def test_env_stack_reward_uses_blocks_solved_before_the_step():
+    """The env's stack reward aims the shaping at the block after those solved before the step."""
     env = ConstructionEnv(num_blocks=2, task="stack", seed=2)
     env.reset()
     far = env.goal[0] + [0.0, 0.12, 0.0]
@@ -443,6 +465,7 @@ def test_env_stack_reward_uses_blocks_solved_before_the_step():
 
 
 def test_env_throw_and_flip_success_on_built_states():
+    """The env scores throw and flip success on hand-built states."""
     env = ConstructionEnv(num_blocks=2, task="throw", seed=0)
     env.reset()
     g = env.goal
@@ -517,6 +540,7 @@ def _pick_and_place(
 
 
 def test_scripted_pick_and_place_reaches_the_goal():
+    """A scripted grasp solves pick & place on most seeds (Fetch backend)."""
     solved = 0
     for seed in range(5):
         env = ConstructionEnv(num_blocks=1, task="pick_and_place", seed=seed)
@@ -530,6 +554,7 @@ def test_scripted_pick_and_place_reaches_the_goal():
 
 
 def test_scripted_stacking_of_two_blocks():
+    """A scripted controller stacks two blocks stably on most seeds."""
     solved = 0
     for seed in range(5):
         env = ConstructionEnv(num_blocks=2, task="stack", seed=seed)
@@ -549,10 +574,12 @@ def test_scripted_stacking_of_two_blocks():
     [("free_play", "fetch"), ("flip", "fetch"), ("multitower", "simple")],
 )
 def test_check_env_specs(task, backend):
+    """ConstructionEnv passes TorchRL's spec check on both backends."""
     check_env_specs(ConstructionEnv(num_blocks=2, task=task, seed=0, backend=backend))
 
 
 def test_serial_env_with_partial():
+    """A SerialEnv of ConstructionEnvs gives its workers different goals."""
     make = functools.partial(ConstructionEnv, num_blocks=2, task="pick_and_place")
     env = SerialEnv(2, make)
     env.set_seed(3)
@@ -564,6 +591,7 @@ def test_serial_env_with_partial():
 
 @pytest.mark.slow
 def test_parallel_env_specs():
+    """ConstructionEnv works inside a ParallelEnv."""
     env = ParallelEnv(2, functools.partial(ConstructionEnv, num_blocks=2, task="stack"))
     check_env_specs(env, seed=0)
     env.close()
@@ -571,6 +599,7 @@ def test_parallel_env_specs():
 
 @pytest.mark.slow
 def test_render_headless():
+    """Offscreen rendering returns a non-blank RGB frame."""
     env = ConstructionEnv(num_blocks=2, task="stack", seed=0)
     env.reset()
     img = env.render(height=48, width=64, camera="fixed")
@@ -582,18 +611,19 @@ def test_render_headless():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"task": "push"}, "valid tasks: free_play, stack"),
+        ({"task": "push"}, r"unknown construction task 'push'; known: .*stack"),
         ({"num_blocks": 0}, "1..8"),
         ({"num_blocks": 9}, "1..8"),
         ({"num_blocks": 2.5}, "1..8"),
         ({"num_blocks": None}, "1..8"),
-        ({"reward_form": "dense"}, "paper, original"),
+        ({"task": "stack", "reward_form": "dense"}, "paper, original"),
         ({"backend": "mjx"}, "fetch, simple"),
         ({"stable_steps": -1}, "stable_steps"),
         ({"max_episode_steps": 0}, "max_episode_steps"),
     ],
 )
 def test_bad_constructor_arguments(kwargs, match):
+    """Bad tasks, block counts, forms, backends and lengths are rejected clearly."""
     with pytest.raises(ValueError, match=match):
         ConstructionEnv(**kwargs)
 
@@ -603,6 +633,7 @@ def test_bad_constructor_arguments(kwargs, match):
     [([0.0, 0.0, 0.0], "shape"), ([0.0, float("nan"), 0.0, 0.0], "NaN")],
 )
 def test_bad_actions_are_rejected(action, match):
+    """Malformed or NaN actions are rejected."""
     env = ConstructionEnv(num_blocks=1, seed=0)
     env.reset()
     with pytest.raises(ValueError, match=match):
@@ -611,6 +642,7 @@ def test_bad_actions_are_rejected(action, match):
 
 @pytest.mark.parametrize("n", [2, 8])
 def test_all_tasks_construct_and_step(n):
+    """Every built-in task builds and steps with 2 and 8 blocks."""
     for task in TASKS:
         env = ConstructionEnv(num_blocks=n, task=task, seed=0)
         td = env.rollout(2)
@@ -621,6 +653,7 @@ def test_all_tasks_construct_and_step(n):
 
 # ------------------------------------------------------- simple backend
 def test_simple_backend_same_interface_and_behaviour():
+    """The simple backend has the Fetch interface, start pose and step size."""
     env = ConstructionEnv(num_blocks=3, task="stack", seed=0, backend="simple")
     assert "include" not in env.xml and "file=" not in env.xml
     fetch = ConstructionEnv(num_blocks=3, task="stack", seed=0)
@@ -640,6 +673,7 @@ def test_simple_backend_same_interface_and_behaviour():
 
 
 def test_simple_backend_reach_envelope():
+    """The simple backend keeps the gripper within Fetch's reach and above the table."""
     env = ConstructionEnv(num_blocks=1, task="free_play", seed=0, backend="simple")
     td = env.reset()
     for _ in range(50):
@@ -651,6 +685,7 @@ def test_simple_backend_reach_envelope():
 
 
 def test_simple_backend_scripted_pick_and_place():
+    """The scripted grasp also solves pick & place on the simple backend."""
     solved = 0
     for seed in range(3):
         env = ConstructionEnv(
@@ -675,6 +710,7 @@ def test_simple_backend_scripted_pick_and_place():
     ],
 )
 def test_env_reward_and_success_are_the_pure_functions(task, form):
+    """The env's reward and success are the task functions with the env's constants."""
     env = ConstructionEnv(num_blocks=3, task=task, seed=4, reward_form=form)
     td = env.rollout(5)["next"]
     obj, goal, agent = td[OBJECTS_OBS], td[OBJECTS_GOAL], td[AGENT_OBS]

@@ -1,3 +1,5 @@
+"""Tests of the interaction metrics, episode scores and model evaluation data."""
+
 from __future__ import annotations
 
 import math
@@ -11,6 +13,7 @@ from ceeus_torchrl.metrics import (
     episode_score,
     playground_interaction_metrics,
 )
+from ceeus_torchrl.tasks import get_task
 
 
 def _transitions(objects, next_objects, agent=None):
@@ -25,6 +28,7 @@ def _transitions(objects, next_objects, agent=None):
 
 
 def test_playground_counts_moved_objects():
+    """PLAYGROUND interaction time counts steps by the number of objects moved (not velocities)."""
     objects = torch.zeros(4, 4, 6)
     nxt = objects.clone()
     nxt[1, 0, 0] = 0.01  # one object moves in x
@@ -40,6 +44,7 @@ def test_playground_counts_moved_objects():
 
 
 def test_playground_move_threshold_is_strict():
+    """An object moves only when it is displaced by more than 1e-3."""
     objects = torch.zeros(2, 1, 6)
     nxt = objects.clone()
     nxt[0, 0, 0] = 0.5e-3
@@ -49,6 +54,7 @@ def test_playground_move_threshold_is_strict():
 
 
 def test_playground_wall_check_position_vs_original():
+    """Wall time checks the agent position, or the original's velocity bug (D18)."""
     agent = torch.zeros(3, 4)
     agent[0, 0] = 1.82  # at a wall
     agent[1, 3] = -1.79  # only a velocity near 1.8: the original's bug counts it
@@ -62,6 +68,7 @@ def test_playground_wall_check_position_vs_original():
 
 
 def test_construction_metrics():
+    """CONSTRUCTION pushed, lifted and flipped times, with angle wrap not counted as a flip."""
     h = 0.4245
     objects = torch.zeros(5, 3, 12)
     objects[..., 2] = h
@@ -80,6 +87,7 @@ def test_construction_metrics():
 
 
 def test_metrics_accept_time_batched_data():
+    """Metrics accept [envs, time, ...] batches."""
     objects = torch.zeros(2, 3, 4, 6)  # [envs, time, N, d]
     nxt = objects.clone()
     nxt[0, 0, 0, 0] = 1.0
@@ -88,6 +96,7 @@ def test_metrics_accept_time_batched_data():
 
 
 def test_episode_scores():
+    """final, sustained (more than stable_steps) and max episode scores."""
     placed_late = torch.tensor([0.0] * 4 + [0.5] * 2 + [1.0] * 6)
     flicker = torch.tensor([1.0, 0.5] * 6)
     assert episode_score(placed_late, "sustained").item() == 1.0
@@ -104,11 +113,33 @@ def test_episode_scores():
         episode_score(flicker, "best")
 
 
+@pytest.mark.parametrize(
+    ("env", "task", "scoring"),
+    [
+        ("playground", "push", "final"),
+        ("construction", "throw", "final"),
+        ("construction", "flip", "final"),
+        ("construction", "pick_and_place", "sustained"),
+        ("construction", "stack", "max"),
+        ("construction", "multitower", "max"),
+    ],
+)
+def test_task_scoring_scores_episodes(env, task, scoring):
+    """Each task's registry scoring is the original's rule, and episode_score applies it."""
+    assert get_task(env, task).scoring == scoring
+    # half held for 6 steps, all solved for one step, a quarter at the end
+    episode = torch.tensor([0.0] + [0.5] * 6 + [1.0, 0.25])
+    expected = {"final": 0.25, "sustained": 0.5, "max": 1.0}[scoring]
+    score = episode_score(episode, get_task(env, task).scoring)
+    assert score.item() == expected
+
+
 if __name__ == "__main__":
     pytest.main([__file__])
 
 
 def test_directed_random_policy_moves_objects_more_than_random_actions():
+    """The directed random policy interacts with objects far more than random actions."""
     from ceeus_torchrl.envs import PlaygroundEnv
     from ceeus_torchrl.metrics import directed_random_episodes
 
@@ -128,6 +159,7 @@ def _any_object_moved(data) -> float:
 
 
 def test_multistep_error_of_a_no_change_model_equals_the_baseline():
+    """A zero-delta model's multistep error equals the no-change baseline."""
     from ceeus_torchrl.metrics import (
         directed_random_episodes,
         multistep_prediction_error,

@@ -1,4 +1,4 @@
-"""Tests of PlaygroundEnv and the pure push reward / success functions."""
+"""Tests of PlaygroundEnv and the pure push reward / success functions (tasks.push)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from ceeus_torchrl.keys import (
     OBJECTS_OBS,
     OBJECTS_STATIC,
 )
-from ceeus_torchrl.rewards import push_reward, push_solved, push_success
+from ceeus_torchrl.tasks.push import push_reward, push_solved, push_success
 
 ALL_TYPES = ("cube", "cube_light", "cylinder", "pyramid")
 
@@ -45,6 +45,7 @@ def _place(env: PlaygroundEnv, agent_xy, objects_xy) -> None:
 
 # ----------------------------------------------------------------- layout
 def test_scene_layout_matches_reference():
+    """Arena, agent and object physics match the original scene."""
     env = PlaygroundEnv(seed=0)
     m = env.model
     assert m.opt.timestep == pytest.approx(0.002)
@@ -94,6 +95,7 @@ def test_scene_layout_matches_reference():
 
 
 def test_object_order_and_static_colour():
+    """Objects are sorted into the canonical order (unless disabled) with their colours as static features."""
     env = PlaygroundEnv(objects=("pyramid", "cylinder", "cube", "pyramid"), seed=0)
     assert env.object_types == ("cube", "cylinder", "pyramid", "pyramid")
     assert env.object_names == ("cube0", "cylinder0", "pyramid0", "pyramid1")
@@ -110,6 +112,7 @@ def test_object_order_and_static_colour():
 
 @pytest.mark.parametrize("n", [1, 6, 8])
 def test_keys_and_dimensions(n):
+    """Observation keys and shapes for 1 to 8 objects, and truncation at max_episode_steps."""
     objects = tuple(ALL_TYPES[i % 4] for i in range(n))
     env = PlaygroundEnv(objects=objects, task="push", seed=1, max_episode_steps=4)
     td = env.rollout(4)
@@ -126,6 +129,7 @@ def test_keys_and_dimensions(n):
 
 
 def test_free_play_has_no_goal_and_zero_reward():
+    """Free play has no goal, zero reward and success, and 200-step episodes (push 500)."""
     env = PlaygroundEnv(seed=0)
     assert env.max_episode_steps == 200
     assert PlaygroundEnv(task="push").max_episode_steps == 500
@@ -137,6 +141,7 @@ def test_free_play_has_no_goal_and_zero_reward():
 
 # ------------------------------------------------------------------ reset
 def test_reset_distribution():
+    """Resets place agent and objects per the original's distribution with a shared push target."""
     env = PlaygroundEnv(objects=ALL_TYPES * 2, task="push", seed=3)
     for _ in range(30):
         td = env.reset()
@@ -156,6 +161,7 @@ def test_reset_distribution():
 
 
 def test_reset_success_reflects_the_initial_state():
+    """The reset success is the push success of the initial state."""
     env = PlaygroundEnv(task="push", seed=0)
     seen = []
     for _ in range(40):
@@ -178,6 +184,7 @@ def _trajectory(env: PlaygroundEnv, steps: int = 15) -> torch.Tensor:
 
 
 def test_seeding_reproduces_resets_and_trajectories():
+    """The same seed reproduces resets, goals and trajectories exactly."""
     a = PlaygroundEnv(task="push", seed=7)
     b = PlaygroundEnv(task="push", seed=7)
     torch.testing.assert_close(_trajectory(a), _trajectory(b), rtol=0, atol=0)
@@ -194,6 +201,7 @@ def test_seeding_reproduces_resets_and_trajectories():
 
 # ---------------------------------------------------------------- physics
 def test_agent_terminal_speed():
+    """The agent reaches 2 m/s under full force and actions are clipped to [-1, 1]."""
     env = PlaygroundEnv(objects=("cube",), seed=0)
     env.reset()
     _place(env, [-1.5, 0.0], [[1.5, 1.5]])
@@ -210,6 +218,7 @@ def test_agent_terminal_speed():
 
 
 def test_velocity_decay_per_step():
+    """Each object type loses velocity per step at the original's rate."""
     env = PlaygroundEnv(seed=0)
     env.reset()
     expected = {"cube": 0.990, "cube_light": 0.975, "cylinder": 0.980, "pyramid": 0.456}
@@ -231,12 +240,14 @@ def _push_distance(type_name: str) -> float:
 
 
 def test_pyramid_is_much_harder_to_push_than_a_cube():
+    """The heavy, damped pyramid moves far less than a cube under the same push."""
     cube, pyramid = _push_distance("cube"), _push_distance("pyramid")
     assert cube > 1.0
     assert 0.0 < pyramid < 0.5 * cube
 
 
 def test_objects_stay_inside_walls_under_random_actions():
+    """The walls keep the agent and every object inside the arena."""
     # Full-force actions held for 25 steps drive the agent and the objects into the walls.
     env = PlaygroundEnv(objects=ALL_TYPES * 2, seed=5, max_episode_steps=300)
     gen = torch.Generator().manual_seed(0)
@@ -255,6 +266,7 @@ def test_objects_stay_inside_walls_under_random_actions():
 
 # ---------------------------------------------------------- push reward
 def test_push_reward_paper_and_original_forms():
+    """push_reward: Eq. S2 dead zone (paper) and the per-coordinate norm (original)."""
     goal = torch.tensor([[0.5, 0.5]]).expand(3, 2)
     xy = torch.tensor([[0.5, 0.6], [1.5, 0.5], [0.5, -0.5]])
     # distances 0.1 (clipped to 0.23), 1.0, 1.0
@@ -267,6 +279,7 @@ def test_push_reward_paper_and_original_forms():
 
 
 def test_push_success_forms_and_thresholds():
+    """push_success: L2 0.35 (paper), box 0.35 / 0.40 above five objects (original), custom threshold."""
     goal = torch.zeros(4, 2)
     xy = torch.tensor([[0.3, 0.3], [0.2, 0.0], [0.36, 0.0], [1.0, 1.0]])
     # L2: 0.42 (no), 0.2 (yes), 0.36 (no), 1.41 (no)
@@ -283,6 +296,7 @@ def test_push_success_forms_and_thresholds():
 
 
 def test_push_functions_broadcast_over_leading_dims():
+    """Push reward and success broadcast over batch/ensemble dims and reject bad input."""
     gen = torch.Generator().manual_seed(0)
     xy = torch.randn(3, 5, 4, 2, generator=gen)  # [B, E, N, 2]
     goal = torch.randn(3, 1, 1, 2, generator=gen).expand(3, 5, 4, 2)
@@ -307,6 +321,7 @@ def test_push_functions_broadcast_over_leading_dims():
 
 @pytest.mark.parametrize("form", ["paper", "original"])
 def test_env_reward_and_success_use_the_functions(form):
+    """The env's reward and success are the push functions of its chosen forms."""
     env = PlaygroundEnv(task="push", seed=2, reward_form=form, success_form=form)
     td = env.rollout(5)
     xy = td[("next", *OBJECTS_OBS)][..., :2]
@@ -319,7 +334,7 @@ def test_env_reward_and_success_use_the_functions(form):
     )
     # A hand-built state: three objects within 0.3 of the goal, one far away.
     g = np.array([0.5, 0.5])
-    env._goal = g
+    env._goal = np.broadcast_to(g, (4, 2)).copy()  # the task's goal is [N, 2]
     far = np.array([-1.2, -1.2])
     _place(env, [-1.5, 1.5], [g + [0.15, 0.0], g - [0.15, 0.0], g + [0.0, 0.3], far])
     out = env.step(_action(0.0, 0.0))["next"]
@@ -335,11 +350,13 @@ def test_env_reward_and_success_use_the_functions(form):
 
 # ---------------------------------------------------------- batched envs
 def test_check_env_specs_single():
+    """PlaygroundEnv passes TorchRL's spec check for free play and push."""
     check_env_specs(PlaygroundEnv(seed=0))
     check_env_specs(PlaygroundEnv(task="push", seed=0))
 
 
 def test_serial_env_seeding_and_specs():
+    """A seeded SerialEnv is reproducible and gives its workers different seeds."""
     make = functools.partial(PlaygroundEnv, task="push", max_episode_steps=10)
     env = SerialEnv(2, make)
     env.set_seed(4)
@@ -360,6 +377,7 @@ def test_serial_env_seeding_and_specs():
 
 @pytest.mark.slow
 def test_parallel_env_specs():
+    """PlaygroundEnv works inside a ParallelEnv."""
     make = functools.partial(PlaygroundEnv, objects=("cube", "pyramid"), task="push")
     env = ParallelEnv(2, make)
     try:
@@ -374,6 +392,7 @@ def test_parallel_env_specs():
 
 # ------------------------------------------------------------- bad input
 def test_bad_constructor_arguments():
+    """Bad objects, tasks, forms and lengths are rejected with clear messages."""
     with pytest.raises(ValueError, match="cube_light"):
         PlaygroundEnv(objects=("cube", "sphere"))
     with pytest.raises(ValueError, match="1 to 8"):
@@ -382,8 +401,10 @@ def test_bad_constructor_arguments():
         PlaygroundEnv(objects=("cube",) * 9)
     with pytest.raises(ValueError, match="free_play"):
         PlaygroundEnv(task="stack")
-    with pytest.raises(ValueError, match="valid forms"):
+    with pytest.raises(ValueError, match="reward_form 'sum' for push; valid: paper, original"):
         PlaygroundEnv(task="push", reward_form="sum")
+    with pytest.raises(ValueError, match="success_form 'l1' for push; valid: paper, original"):
+        PlaygroundEnv(task="push", success_form="l1")
     with pytest.raises(ValueError, match="max_episode_steps"):
         PlaygroundEnv(max_episode_steps=0)
     assert PlaygroundEnv(objects="pyramid").object_types == ("pyramid",)
@@ -399,6 +420,7 @@ def test_bad_constructor_arguments():
     ],
 )
 def test_bad_actions_raise_before_simulating(action, match):
+    """Malformed or non-finite actions raise before the simulator is touched."""
     env = PlaygroundEnv(seed=0)
     env.reset()
     time_before, qpos_before = env.data.time, env.data.qpos.copy()
@@ -411,6 +433,7 @@ def test_bad_actions_raise_before_simulating(action, match):
 
 
 def test_xml_is_self_contained():
+    """The generated MJCF loads without external files."""
     xml = playground_xml(("cylinder",))
     model = mujoco.MjModel.from_xml_string(xml)
     assert model.nq == 2 + 3 and model.nu == 2
@@ -430,6 +453,7 @@ def _gl_problem() -> str | None:
 
 
 def test_render_headless():
+    """Offscreen rendering returns a non-blank RGB frame."""
     problem = _gl_problem()
     if problem is not None:
         pytest.skip(problem)

@@ -9,17 +9,12 @@ import torch
 from tensordict import TensorDict
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS
-from ceeus_torchrl.rewards import (
-    EnsembleDisagreementReward,
-    FlipReward,
-    PickAndPlaceReward,
-    PushReward,
-    StackReward,
-    ThrowReward,
-    pick_and_place_reward,
-    push_reward,
-    task_reward,
-)
+from ceeus_torchrl.rewards import EnsembleDisagreementReward, TaskReward
+from ceeus_torchrl.tasks import get_task
+from ceeus_torchrl.tasks.pick_and_place import pick_and_place_reward
+from ceeus_torchrl.tasks.push import push_reward
+from ceeus_torchrl.tasks.stack import stack_reward
+from ceeus_torchrl.tasks.throw import throw_reward
 
 
 def state_td(
@@ -35,6 +30,7 @@ def state_td(
 # --------------------------------------------------------------------------
 # Disagreement
 def test_disagreement_zero_when_members_agree():
+    """Identical member predictions give zero disagreement."""
     agent = torch.randn(3, 1, 10).expand(3, 5, 10)
     objects = torch.randn(3, 1, 4, 12).expand(3, 5, 4, 12)
     out = EnsembleDisagreementReward()(state_td(agent, objects))["reward"]
@@ -43,6 +39,7 @@ def test_disagreement_zero_when_members_agree():
 
 
 def test_disagreement_is_unbiased_std_summed_and_grows():
+    """Disagreement is the summed unbiased std (or var) and scales with the spread."""
     torch.manual_seed(0)
     agent = torch.randn(2, 5, 10)
     objects = torch.randn(2, 5, 4, 12)
@@ -65,6 +62,7 @@ def test_disagreement_is_unbiased_std_summed_and_grows():
 
 
 def test_disagreement_normalized_space_and_options():
+    """Normalized space, use_agent and the argument checks of the disagreement reward."""
     torch.manual_seed(1)
     agent = torch.randn(4, 5, 10)
     objects = torch.randn(4, 5, 3, 12)
@@ -102,18 +100,18 @@ def test_disagreement_fast_path_signature():
 # --------------------------------------------------------------------------
 # Task rewards on hand-built states (E = 2 members)
 def test_push_reward_member_mean():
+    """TaskReward(push) is the member mean of push_reward, in both forms."""
     objects = torch.zeros(3, 2, 4, 6)
     objects[:, 1, :, 0] = 1.0  # member 1 predicts every object 1 m away in x
     goal = torch.zeros(3, 2, 4, 2)
-    out = PushReward()(state_td(torch.zeros(3, 2, 4), objects, goal))["reward"]
+    td = state_td(torch.zeros(3, 2, 4), objects, goal)
+    out = TaskReward("push", env="playground")(td)["reward"]
     # member 0: 4 * -0.23; member 1: 4 * -1.
     torch.testing.assert_close(out, torch.full((3, 1), (-0.92 - 4.0) / 2))
     torch.testing.assert_close(
         out.squeeze(-1), push_reward(objects[..., :2], goal).mean(-1)
     )
-    orig = PushReward(form="original")(state_td(torch.zeros(3, 2, 4), objects, goal))[
-        "reward"
-    ]
+    orig = TaskReward("push", env="playground", form="original")(td)["reward"]
     expected = (
         -(torch.tensor(0.23**2 * 8).sqrt() + torch.tensor(1.0 * 4 + 0.23**2 * 4).sqrt())
         / 2
@@ -122,11 +120,15 @@ def test_push_reward_member_mean():
 
 
 def test_pick_and_place_reward():
+    """TaskReward(pick_and_place) is the member mean of -sum max(d, 0.025)."""
     objects = torch.zeros(2, 4, 12)
     objects[0, 0, 2] = 0.5  # member 0: block 0 half a metre above its goal
     goal = torch.zeros(2, 4, 3)
-    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[])
-    out = PickAndPlaceReward()(td)["reward"]
+    td = TensorDict(
+        {AGENT_OBS: torch.zeros(2, 10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal},
+        batch_size=[],
+    )
+    out = TaskReward("pick_and_place", env="construction")(td)["reward"]
     torch.testing.assert_close(
         out, torch.tensor([(-(0.5 + 3 * 0.025) - 4 * 0.025) / 2])
     )
@@ -136,16 +138,27 @@ def test_pick_and_place_reward():
 
 
 def test_throw_reward():
+    """TaskReward(throw) gives the sparse site term plus the 0.001 exp kernel."""
     objects = torch.zeros(1, 2, 12)
     goal = torch.zeros(1, 2, 3)
     goal[..., 1, 0] = 1.0  # block 1 is 1 m short of its site in x
-    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[])
-    out = ThrowReward()(td)["reward"]
+    td = TensorDict(
+        {AGENT_OBS: torch.zeros(1, 10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal},
+        batch_size=[],
+    )
+    out = TaskReward("throw", env="construction")(td)["reward"]
     expected = -1.0 + 1e-3 * (math.exp(-0.5) - 1.0)
     torch.testing.assert_close(out, torch.tensor([expected]))
+    orig = TaskReward(
+        "throw", env="construction", form="original", constants={"height_threshold": 0.4}
+    )(td)["reward"]
+    torch.testing.assert_close(
+        orig, throw_reward(objects, goal, form="original", height_threshold=0.4)
+    )
 
 
 def test_stack_reward_next_block_context():
+    """TaskReward(stack) takes the next block from reset_context's real state (D17 mask)."""
     n = 3
     goal = torch.zeros(2, n, 3)
     goal[..., :, 2] = torch.tensor([0.0, 0.05, 0.10])  # one tower
@@ -154,10 +167,12 @@ def test_stack_reward_next_block_context():
     real[..., 1:, 2] = 0.0
     agent = torch.zeros(2, 10)
     agent[..., :3] = torch.tensor([0.3, 0.0, 0.2])
-    reward = StackReward()
+    reward = TaskReward("stack", env="construction")
+    assert reward.context is None
     state = {AGENT_OBS: agent, OBJECTS_OBS: real, OBJECTS_GOAL: goal}
     reward.reset_context(state)
-    assert int(reward.next_block) == 1  # next block to stack is block 1
+    # next block to stack is block 1 (for every member)
+    assert reward.context["next_block"].tolist() == [1, 1]
     out = reward(state_td(agent.unsqueeze(0), real.unsqueeze(0), goal.unsqueeze(0)))[
         "reward"
     ]
@@ -170,19 +185,15 @@ def test_stack_reward_next_block_context():
         "reward"
     ]
     torch.testing.assert_close(out, torch.tensor([[-1.0]]))
-    unmasked = StackReward(mask_shaping=False)
-    unmasked.reset_context(state)
-    out = unmasked(state_td(agent.unsqueeze(0), pred.unsqueeze(0), goal.unsqueeze(0)))[
-        "reward"
-    ]
+    unmasked = stack_reward(agent, pred, goal, 1, mask_shaping=False)
     torch.testing.assert_close(
-        out, torch.tensor([[-1.0 - 0.01 * math.sqrt(0.3**2 + 0.15**2)]])
+        unmasked, torch.full((2,), -1.0 - 0.01 * math.sqrt(0.3**2 + 0.15**2))
     )
     # A complete tower: the shaping target is the resting position (0, 0, 0).
     done = torch.zeros(2, n, 12)
     done[..., :, 2] = goal[..., :, 2]
     reward.reset_context({AGENT_OBS: agent, OBJECTS_OBS: done, OBJECTS_GOAL: goal})
-    assert int(reward.next_block) == n
+    assert reward.context["next_block"].tolist() == [n, n]
     out = reward(state_td(agent.unsqueeze(0), done.unsqueeze(0), goal.unsqueeze(0)))[
         "reward"
     ]
@@ -190,11 +201,15 @@ def test_stack_reward_next_block_context():
         out, torch.tensor([[-0.01 * math.sqrt(0.3**2 + 0.2**2)]])
     )
     reward.reset()
+    assert reward.context is None
     with pytest.raises(RuntimeError, match="reset_context"):
         reward(state_td(agent.unsqueeze(0), done.unsqueeze(0), goal.unsqueeze(0)))
+    with pytest.raises(KeyError, match="lacks"):
+        reward.reset_context({AGENT_OBS: agent, OBJECTS_OBS: done})
 
 
 def test_flip_reward_and_context():
+    """TaskReward(flip) needs the initial gripper constant and never captures it."""
     objects = torch.zeros(2, 2, 12)
     objects[..., 0, 3] = math.pi / 2  # block 0 flipped
     goal = torch.zeros(2, 2, 3)
@@ -202,34 +217,76 @@ def test_flip_reward_and_context():
     agent = torch.zeros(2, 10)
     agent[..., :3] = torch.tensor([0.1, 0.0, 0.0])
     td = state_td(agent.unsqueeze(0), objects.unsqueeze(0), goal.unsqueeze(0))
-    out = FlipReward(initial_gripper_pos=(0.0, 0.0, 0.0))(td)["reward"]
-    torch.testing.assert_close(out, torch.tensor([[-1.0 - 0.001 * 0.1]]))
-    captured = FlipReward()
-    captured.reset_context({AGENT_OBS: agent})
-    torch.testing.assert_close(captured(td)["reward"], torch.tensor([[-1.0]]))
-    captured.reset()
-    with pytest.raises(RuntimeError, match="initial_gripper_pos"):
-        captured(td)
+    given = TaskReward(
+        "flip", env="construction", constants={"initial_gripper_pos": (0.0, 0.0, 0.0)}
+    )
+    torch.testing.assert_close(given(td)["reward"], torch.tensor([[-1.0 - 0.001 * 0.1]]))
+    at_start = TaskReward(
+        "flip", env="construction", constants={"initial_gripper_pos": (0.1, 0.0, 0.0)}
+    )
+    torch.testing.assert_close(at_start(td)["reward"], torch.tensor([[-1.0]]))
+    missing = TaskReward("flip", env="construction")
+    missing.reset_context({AGENT_OBS: agent, OBJECTS_OBS: objects, OBJECTS_GOAL: goal})
+    with pytest.raises(ValueError, match="initial_gripper_pos"):
+        missing(td)
 
 
 def test_task_reward_factory_and_real_states():
-    assert isinstance(task_reward("push"), PushReward)
-    assert isinstance(task_reward("multitower"), StackReward)
-    assert isinstance(task_reward("pick_and_place", threshold=0.03), PickAndPlaceReward)
-    with pytest.raises(ValueError, match="task"):
-        task_reward("juggle")
+    """TaskReward resolves names through the registry and scores real states."""
+    push = TaskReward("push", env="playground")
+    assert push.task is get_task("playground", "push")
+    multitower = TaskReward("multitower", env="construction")
+    assert multitower.task is get_task("construction", "multitower")
+    assert TaskReward(get_task("construction", "stack")).task.name == "stack"
+    with pytest.raises(ValueError, match="unknown construction task 'juggle'"):
+        TaskReward("juggle", env="construction")
+    with pytest.raises(ValueError, match="env="):
+        TaskReward("push")
+    with pytest.raises(ValueError, match="no goal"):
+        TaskReward("free_play", env="construction")
+    with pytest.raises(ValueError, match="unknown form 'dense'"):
+        TaskReward("push", env="playground", form="dense")
     # members=False scores real states [*B, N, d] directly.
     objects, goal = torch.zeros(6, 4, 12), torch.zeros(6, 4, 3)
-    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[6])
-    out = PickAndPlaceReward(members=False)(td)["reward"]
+    td = TensorDict(
+        {AGENT_OBS: torch.zeros(6, 10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal},
+        batch_size=[6],
+    )
+    out = TaskReward("pick_and_place", env="construction", members=False)(td)["reward"]
     torch.testing.assert_close(out, torch.full((6, 1), -0.1))
 
 
+@pytest.mark.parametrize(
+    ("env", "task"),
+    [
+        ("playground", "push"),
+        ("construction", "stack"),
+        ("construction", "multitower"),
+        ("construction", "pick_and_place"),
+        ("construction", "throw"),
+        ("construction", "flip"),
+    ],
+)
+def test_task_reward_in_keys_are_agent_objects_goal(env, task):
+    """Every task reward reads agent, objects and goal, and writes "reward"."""
+    reward = TaskReward(task, env=env)
+    assert reward.in_keys == [AGENT_OBS, OBJECTS_OBS, OBJECTS_GOAL]
+    assert reward.out_keys == ["reward"]
+
+
 def test_per_member_output_option():
+    """member_mean=False writes per-member rewards whose mean is the default output."""
     objects = torch.zeros(3, 2, 4, 12)
     objects[:, 1, 0, 0] = 1.0
     goal = torch.zeros(3, 2, 4, 3)
-    td = TensorDict({OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, batch_size=[3])
-    per_member = PickAndPlaceReward(member_mean=False)(td)["reward"]
+    td = TensorDict(
+        {AGENT_OBS: torch.zeros(3, 2, 10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal},
+        batch_size=[3],
+    )
+    per_member = TaskReward("pick_and_place", env="construction", member_mean=False)(
+        td
+    )["reward"]
     assert per_member.shape == (3, 2, 1)
-    torch.testing.assert_close(per_member.mean(-2), PickAndPlaceReward()(td)["reward"])
+    torch.testing.assert_close(
+        per_member.mean(-2), TaskReward("pick_and_place", env="construction")(td)["reward"]
+    )

@@ -18,11 +18,17 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from ceeus_torchrl.tasks.base import Task, get_task, register_task, task_names
+from ceeus_torchrl.tasks.base import (
+    Task,
+    get_task,
+    register_task,
+    task_names,
+    unregister_task,
+)
 
 # Importing a task file registers its task.
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
     if _module not in ("base", "blocks"):
         importlib.import_module(f"{__name__}.{_module}")
 
-__all__ = ["Task", "get_task", "register_task", "task_names"]
+__all__ = ["Task", "get_task", "register_task", "task_names", "unregister_task"]

@@ -26,7 +26,14 @@ import torch
 if TYPE_CHECKING:  # the planners package imports the envs, which import the tasks
     from ceeus_torchrl.planners.config import ICEMConfig
 
-__all__ = ["EpisodeScoring", "Task", "get_task", "register_task", "task_names"]
+__all__ = [
+    "EpisodeScoring",
+    "Task",
+    "get_task",
+    "register_task",
+    "task_names",
+    "unregister_task",
+]
 
 EpisodeScoring = str
 """``"final"``, ``"sustained"`` or ``"max"`` (see :func:`ceeus_torchrl.metrics.episode_score`)."""
@@ -203,6 +210,16 @@ def get_task(env: str, name: str) -> Task:
         known = ", ".join(task_names(env)) or "none"
         raise ValueError(f"unknown {env} task {name!r}; known: {known}")
     return task
+
+
+def unregister_task(env: str, name: str) -> None:
+    """Remove a task from the registry (e.g. to redefine it in a notebook).
+
+    Raises:
+        ValueError: when no such task is registered.
+    """
+    get_task(env, name)
+    del _REGISTRY[(env, name)]
 
 
 def task_names(env: str | None = None) -> tuple[str, ...]:
