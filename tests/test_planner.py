@@ -1,9 +1,15 @@
-"""Tests of the colored noise and the iCEM planner (ceeus_torchrl.planners)."""
+"""Tests of the colored noise and the iCEM planner (ceeus_torchrl.planners).
+
+The per-setting checks live in ``test_planner_settings.py``, the loop's
+arithmetic in ``test_planner_loop.py`` and ``ICEMConfig`` in
+``test_planner_config.py``.
+"""
 
 from __future__ import annotations
 
 import math
 import warnings
+from contextlib import contextmanager
 
 import pytest
 import torch
@@ -15,10 +21,11 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner, WorldModelWrapper
 
 from ceeus_torchrl.planners import (
+    ICEMConfig,
     ICEMPlanner,
+    ImaginationEnv,
     colored_noise,
     colored_noise_actions,
-    icem_settings,
 )
 
 # --------------------------------------------------------------------------
@@ -47,7 +54,7 @@ def _specs(env: EnvBase, low: float = -1.0, high: float = 1.0) -> None:
 
 
 class PointMassModelEnv(ModelBasedEnvBase):
-    """Batch-unlocked model env; planned through ``env.rollout``."""
+    """Batch-unlocked model env without the ImaginationEnv protocol: planned through ``env.rollout``."""
 
     def __init__(self, low: float = -1.0, high: float = 1.0) -> None:
         super().__init__(
@@ -65,28 +72,36 @@ class PointMassModelEnv(ModelBasedEnvBase):
 
 
 class FastPointMassEnv(PointMassModelEnv):
-    """Same env with the CONTRACT fast path (``expand_state`` / ``imagine``)."""
+    """Same env implementing :class:`ImaginationEnv` (the tensor fast path); records candidates."""
+
+    ensemble_size = 1
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.imagined: list[torch.Tensor] = []
         self.record = False
-        self.transition_model = self.world_model[0]
-        self.reward_model = self.world_model[1]
 
     def expand_state(self, tensordict: TensorDictBase) -> dict:
         return {k: tensordict.get(k) for k in ("pos", "vel", "goal")}
 
-    def imagine(self, state: dict, actions: torch.Tensor) -> torch.Tensor:
+    def imagine_step(self, state: dict, action: torch.Tensor):
+        pos, vel = self.world_model[0].module(state["pos"], state["vel"], action)
+        reward = self.world_model[1].module(pos, state["goal"]).squeeze(-1)
+        return {**state, "pos": pos, "vel": vel}, reward
+
+    def imagine(self, state: dict, actions: torch.Tensor, *, step=None) -> torch.Tensor:
         if self.record:
             self.imagined.append(actions.clone())
-        pos, vel, goal = state["pos"], state["vel"], state["goal"]
-        step, reward = self.world_model[0].module, self.world_model[1].module
-        out = []
+        step = step or self.imagine_step
+        rewards = []
         for t in range(actions.shape[-2]):
-            pos, vel = step(pos, vel, actions[..., t, :])
-            out.append(reward(pos, goal))
-        return torch.cat(out, -1)
+            state, reward = step(state, actions[..., t, :])
+            rewards.append(reward)
+        return torch.stack(rewards, -1)
+
+    @contextmanager
+    def prepared(self, matmul_dtype=None):
+        yield self
 
 
 class RealPointMass(EnvBase):
@@ -146,11 +161,10 @@ def run_episode(
 
 
 SMALL = {"planning_horizon": 12, "num_samples": 24, "num_elites": 5, "iterations": 3}
-
-
 # --------------------------------------------------------------------------
 # Colored noise
 def test_colored_noise_shape_and_seed():
+    """Shapes, seeding and argument checks of the colored-noise generators."""
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     a = colored_noise_actions(2.0, (3, 7), 30, 4, generator=g1)
     b = colored_noise_actions(2.0, (3, 7), 30, 4, generator=g2)
@@ -166,6 +180,7 @@ def test_colored_noise_shape_and_seed():
 
 @pytest.mark.parametrize("beta", [0.0, 1.0, 2.0, 3.0])
 def test_colored_noise_spectral_slope(beta):
+    """The power spectrum falls off as f^-beta."""
     g = torch.Generator().manual_seed(0)
     n = 512
     x = colored_noise(beta, (400, n), generator=g).double()
@@ -180,6 +195,7 @@ def test_colored_noise_spectral_slope(beta):
 
 
 def test_colored_noise_per_step_scale():
+    """Per-step std of both normalisations, and smoothness growing with beta."""
     g = torch.Generator().manual_seed(1)
     # White noise: unit per-step std.
     assert (
@@ -203,36 +219,19 @@ def test_colored_noise_per_step_scale():
 
 # --------------------------------------------------------------------------
 # Construction, options, settings
-def test_defaults_are_table_s3_and_profiles():
+def test_defaults_are_table_s3_and_settings_override_config():
+    """The planner's config is Table S3 by default; ``**settings`` override ``config``."""
     planner = ICEMPlanner(FastPointMassEnv())
-    assert (planner.planning_horizon, planner.num_samples, planner.num_elites) == (
-        30,
-        128,
-        10,
-    )
-    assert (
-        planner.iterations == 3
-        and planner.noise_beta == 3.5
-        and planner.init_std == 0.5
-    )
-    assert planner.momentum == 0.1 and planner.num_reused == 3
-    assert (
-        planner.keep_elites
-        and planner.shift_elites
-        and planner.cost_along_trajectory == "sum"
-    )
-    # Paper (D1, D3, D8): execute the elite mean, always add the mean, all steps, K stds.
-    assert planner.execute == "mean" and planner.add_mean_sample
-    assert not planner.best_skip_first and not planner.elite_std_over_ensemble_copies
-    assert planner.use_fast_path
-    orig = ICEMPlanner(FastPointMassEnv(), profile="original", use_mean_actions=False)
-    assert orig.execute == "best" and not orig.add_mean_sample
-    assert orig.best_skip_first and orig.elite_std_over_ensemble_copies
-    assert ICEMPlanner(FastPointMassEnv(), use_mean_actions=False).execute == "best"
-    assert (
-        ICEMPlanner(FastPointMassEnv(), profile="original", execute="mean").execute
-        == "mean"
-    )
+    assert planner.config == ICEMConfig()
+    cfg = planner.config
+    assert (cfg.planning_horizon, cfg.num_samples, cfg.num_elites) == (30, 128, 10)
+    assert cfg.iterations == 3 and cfg.noise_beta == 3.5 and cfg.init_std == 0.5
+    assert cfg.momentum == 0.1 and cfg.num_reused == 3
+    assert cfg.keep_elites and cfg.shift_elites and cfg.cost_along_trajectory == "sum"
+    assert planner.fast_path and not planner.compiled  # CPU: not compiled by default
+    base = ICEMConfig(planning_horizon=7, noise_beta=2.0)
+    planner = ICEMPlanner(FastPointMassEnv(), base, num_samples=12, noise_beta=1.0)
+    assert planner.config == base.replace(num_samples=12, noise_beta=1.0)
     for kwargs, match in (
         ({"cost_along_trajectory": "max"}, "cost_along_trajectory"),
         ({"num_elites": 200}, "num_elites"),
@@ -243,36 +242,32 @@ def test_defaults_are_table_s3_and_profiles():
     ):
         with pytest.raises(ValueError, match=match):
             ICEMPlanner(FastPointMassEnv(), **kwargs)
-    with pytest.raises(ValueError, match="use_fast_path"):
-        ICEMPlanner(PointMassModelEnv(), use_fast_path=True)
+    with pytest.raises(TypeError, match="use_fast_path"):  # removed option
+        ICEMPlanner(FastPointMassEnv(), use_fast_path=False)
 
 
-def test_icem_settings_tables():
-    assert icem_settings("push")["planning_horizon"] == 40
-    assert icem_settings("push")["init_std"] == 0.8
-    stack = icem_settings("stack")
-    assert stack["cost_along_trajectory"] == "best" and not stack["use_mean_actions"]
-    assert icem_settings("throw")["noise_beta"] == 2.0
-    pg = icem_settings("playground_free_play")
-    assert not pg["keep_elites"] and not pg["shift_elites"] and pg["init_std"] == 0.8
-    assert "init_std" not in icem_settings("construction_free_play")  # paper: 0.5 (D4)
-    assert icem_settings("construction_free_play", "original")["init_std"] == 0.8
-    assert not icem_settings("pick_and_place", "original")["shift_elites"]  # D5
-    planner = ICEMPlanner(FastPointMassEnv(), **icem_settings("flip", "original"))
-    assert planner.execute == "best" and planner.profile == "original"
-    with pytest.raises(ValueError, match="task"):
-        icem_settings("dance")
+def test_fast_path_is_chosen_by_the_protocol():
+    """Envs implementing ImaginationEnv take the fast path, any other env ``env.rollout``."""
+    assert isinstance(FastPointMassEnv(), ImaginationEnv)
+    assert not isinstance(PointMassModelEnv(), ImaginationEnv)
+    assert ICEMPlanner(FastPointMassEnv()).fast_path
+    assert not ICEMPlanner(PointMassModelEnv()).fast_path
+    # A TransformedEnv forwards attributes to its base env, but its transforms only
+    # run through env.rollout: it must not take the fast path.
+    assert not ICEMPlanner(TransformedEnv(FastPointMassEnv(), StepCounter())).fast_path
 
 
 # --------------------------------------------------------------------------
 # Planning behaviour
 def test_reaches_goal():
+    """Closed loop on the point mass, the planner reaches the goal."""
     planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)
     final, _ = run_episode(planner, 40)
     assert final < 0.1
 
 
 def test_beats_torchrl_cem_at_same_budget():
+    """iCEM beats TorchRL's CEMPlanner at the same sample budget, for every seed."""
     icem_returns, cem_returns = [], []
     for seed in range(3):
         icem = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=seed)
@@ -285,27 +280,31 @@ def test_beats_torchrl_cem_at_same_budget():
 
 
 def test_fast_path_matches_rollout_path():
+    """The tensor fast path and ``env.rollout`` of the same model plan the same actions."""
     fast = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5)
-    slow = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5, use_fast_path=False)
-    assert fast.use_fast_path and not slow.use_fast_path
+    slow = ICEMPlanner(PointMassModelEnv(), **SMALL, seed=5)
+    assert fast.fast_path and not slow.fast_path
     td = start_td()
     for _ in range(3):
         a_fast = fast(td.clone())["action"]
         a_slow = slow(td.clone())["action"]
         torch.testing.assert_close(a_fast, a_slow)
+        torch.testing.assert_close(fast.last_plan["costs"], slow.last_plan["costs"])
         td["pos"], td["vel"] = PointMassStep()(td["pos"], td["vel"], a_fast)
 
 
 def test_generic_env_without_fast_path():
+    """A plain batched ModelBasedEnvBase is planned through ``env.rollout``."""
     planner = ICEMPlanner(
         PointMassModelEnv(), planning_horizon=5, num_samples=8, num_elites=3, seed=0
     )
-    assert not planner.use_fast_path
+    assert not planner.fast_path
     out = planner(start_td((2,), offset=0.2))
     assert out["action"].shape == (2, 2)
 
 
 def test_actions_are_clipped_to_spec():
+    """Every candidate and the executed action lie within the action bounds."""
     env = FastPointMassEnv(low=-0.3, high=0.2)
     env.record = True
     planner = ICEMPlanner(env, **SMALL, init_std=3.0, seed=0)
@@ -317,28 +316,32 @@ def test_actions_are_clipped_to_spec():
 
 
 def test_shift_elites_overwrite_first_rows():
+    """The previous call's elites, shifted one step, are the first rows of the next call."""
     env = FastPointMassEnv()
     planner = ICEMPlanner(env, **SMALL, keep_elites=False, seed=0)
-    n = planner.num_reused
+    n = planner.config.num_reused
     assert n == 1
     td = start_td()
     planner(td)
-    stored = planner._elites.clone()  # [1, n, H, A]
+    stored = planner.planning_state()["elites"].clone()  # [1, n, H, A]
+    assert stored.shape == (1, n, 12, 2) and bool(planner.planning_state()["has_elites"])
     env.record = True
     planner(td)
     first = env.imagined[0]  # iteration 0 of the second call
-    assert first.shape[1] == planner.num_samples  # overwrite keeps P rows
+    assert first.shape[1] == planner.config.num_samples  # overwrite keeps P rows
     torch.testing.assert_close(first[:, :n, :-1], stored[:, :, 1:])
     # Without shift_elites the first rows are ordinary samples.
     env2 = FastPointMassEnv()
     plain = ICEMPlanner(env2, **SMALL, keep_elites=False, shift_elites=False, seed=0)
     plain(td)
+    stored2 = plain.planning_state()["elites"].clone()
     env2.record = True
     plain(td)
-    assert not torch.allclose(env2.imagined[0][:, :n, :-1], plain._elites[:, :, 1:])
+    assert not torch.allclose(env2.imagined[0][:, :n, :-1], stored2[:, :, 1:])
 
 
 def test_shift_mode_append_and_population_decay():
+    """Appended shifted elites add rows at iteration 0; later iterations shrink by gamma."""
     env = FastPointMassEnv()
     planner = ICEMPlanner(
         env, **SMALL, shift_mode="append", population_decay=1.5, seed=0
@@ -347,11 +350,12 @@ def test_shift_mode_append_and_population_decay():
     env.record = True
     planner(start_td())
     rows = [a.shape[1] for a in env.imagined]
-    n = planner.num_reused
+    n = planner.config.num_reused
     assert rows == [24 + n, 16, 10]  # P + shifted, then max(2K, P/gamma)
 
 
 def test_keep_elites_not_resimulated_and_monotone():
+    """Kept elites join the pool without re-simulation, so the best cost never rises."""
     env = FastPointMassEnv()
     planner = ICEMPlanner(
         env, **SMALL, shift_elites=False, add_mean_sample=False, seed=1
@@ -359,12 +363,13 @@ def test_keep_elites_not_resimulated_and_monotone():
     env.record = True
     planner(start_td())
     assert [a.shape[1] for a in env.imagined] == [24, 24, 24]  # static rollout shape
-    assert planner.last_plan["costs"].shape == (1, 24 + planner.num_reused)
+    assert planner.last_plan["costs"].shape == (1, 24 + planner.config.num_reused)
     best = planner.last_plan["best_costs"][:, 0]
     assert bool((best[1:] <= best[:-1]).all())  # the best elite survives
 
 
 def test_mean_sample_at_last_iteration():
+    """The mean is a candidate of the last iteration, unless add_mean_sample=False."""
     env = FastPointMassEnv()
     planner = ICEMPlanner(env, **{**SMALL, "iterations": 1}, shift_elites=False, seed=0)
     env.record = True
@@ -385,6 +390,7 @@ def test_mean_sample_at_last_iteration():
 
 
 def test_execute_best_vs_mean():
+    """execute='best' runs the cheapest candidate's first action, 'mean' the elite mean's."""
     td = start_td()
     best = ICEMPlanner(FastPointMassEnv(), **SMALL, execute="best", seed=2)
     action = best(td.clone())["action"]
@@ -394,70 +400,21 @@ def test_execute_best_vs_mean():
     mean = ICEMPlanner(FastPointMassEnv(), **SMALL, execute="mean", seed=2)
     action = mean(td.clone())["action"]
     plan = mean.last_plan
-    top = plan["actions"][0, plan["costs"][0].argsort()[: mean.num_elites]]
+    top = plan["actions"][0, plan["costs"][0].argsort()[: mean.config.num_elites]]
     torch.testing.assert_close(action, top.mean(0)[0])
     torch.testing.assert_close(action, plan["elite_mean"][0, 0])
 
 
-def test_cost_sum_vs_best():
-    rewards = torch.tensor([[[5.0, 1.0, 2.0], [0.0, 3.0, 3.0]]])  # [Bf=1, n=2, H=3]
-    env = FastPointMassEnv()
-    total = ICEMPlanner(env, planning_horizon=3, num_samples=4, num_elites=2)
-    torch.testing.assert_close(
-        total._reduce_rewards(rewards), torch.tensor([[-8.0, -6.0]])
-    )
-    best = ICEMPlanner(
-        env,
-        planning_horizon=3,
-        num_samples=4,
-        num_elites=2,
-        cost_along_trajectory="best",
-    )
-    torch.testing.assert_close(
-        best._reduce_rewards(rewards), torch.tensor([[-5.0, -3.0]])
-    )
-    skip = ICEMPlanner(
-        env,
-        planning_horizon=3,
-        num_samples=4,
-        num_elites=2,
-        cost_along_trajectory="best",
-        best_skip_first=True,
-    )
-    torch.testing.assert_close(
-        skip._reduce_rewards(rewards), torch.tensor([[-2.0, -3.0]])
-    )
-    # Per-member rewards [Bf, n, H, E]: reduce over time, then average members.
-    per_member = torch.stack([rewards, 2 * rewards], -1)
-    torch.testing.assert_close(
-        best._reduce_rewards(per_member), torch.tensor([[-7.5, -4.5]])
-    )
-    # End to end both modes plan sensibly.
+def test_cost_best_plans_sensibly():
+    """End to end, cost_along_trajectory='best' also reaches the goal."""
     planner = ICEMPlanner(
         FastPointMassEnv(), **SMALL, cost_along_trajectory="best", seed=0
     )
     assert run_episode(planner, 40)[0] < 0.15
 
 
-def test_elite_std_over_ensemble_copies():
-    elites = torch.randn(1, 10, 4, 2)
-    plain = ICEMPlanner(FastPointMassEnv(), **SMALL)
-    copies = ICEMPlanner(
-        FastPointMassEnv(),
-        **SMALL,
-        elite_std_over_ensemble_copies=True,
-        ensemble_size=5,
-    )
-    _, s_plain = plain._fit(elites)
-    _, s_copies = copies._fit(elites)
-    torch.testing.assert_close(
-        s_copies / s_plain, torch.full_like(s_plain, math.sqrt(45 / 49))
-    )
-    dup = elites.repeat_interleave(5, dim=1)
-    torch.testing.assert_close(s_copies, dup.std(1))
-
-
 def test_state_reset_at_episode_start():
+    """``is_init`` and ``reset()`` forget the warm start; without them it carries over."""
     s0 = start_td()
     s1 = start_td()
     s1["pos"] = torch.tensor([0.3, -0.2])
@@ -485,18 +442,35 @@ def test_state_reset_at_episode_start():
 
 
 def test_partial_reset_in_batch():
+    """reset(mask) resets the warm start and elites of the masked envs only."""
     planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)
     td = start_td((2,), offset=0.3)
     planner(td.clone())
-    assert bool(planner._has_elites.all())
+    assert bool(planner.planning_state()["has_elites"].all())
     td["is_init"] = torch.tensor([[True], [False]])
     planner.reset(td["is_init"])
-    assert planner._has_elites.tolist() == [False, True]
-    assert torch.equal(planner._mean[0], torch.zeros(12, 2))
-    assert not torch.equal(planner._mean[1], torch.zeros(12, 2))
+    state = planner.planning_state()
+    assert state["has_elites"].tolist() == [False, True]
+    assert torch.equal(state["mean"][0], torch.zeros(12, 2))
+    assert not torch.equal(state["mean"][1], torch.zeros(12, 2))
+
+
+def test_planning_state_resumes_exactly():
+    """load_planning_state() continues a run exactly where planning_state() left it."""
+    td = start_td()
+    planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=3)
+    planner(td.clone())
+    saved = {k: v.clone() if torch.is_tensor(v) else v
+             for k, v in planner.planning_state().items()}
+    expected = [planner(td.clone())["action"] for _ in range(2)]
+    resumed = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=99)
+    resumed.load_planning_state(saved)
+    for action in expected:
+        torch.testing.assert_close(resumed(td.clone())["action"], action)
 
 
 def test_batched_equals_alone():
+    """Planning a batch gives env i the actions it gets alone with seed + i."""
     seed, batch = 11, 3
     batched = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=seed)
     alone = [
@@ -514,17 +488,21 @@ def test_batched_equals_alone():
 
 
 def test_seeded_reproducible():
+    """The same seed gives the same action, another seed another one."""
     a = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=4)(start_td())["action"]
     b = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=4)(start_td())["action"]
     c = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5)(start_td())["action"]
     assert torch.equal(a, b) and not torch.equal(a, c)
+    planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=5)
+    planner.set_seed(4)
+    assert torch.equal(planner(start_td())["action"], a)
 
 
 class NaNEnv(FastPointMassEnv):
     """Rewards are NaN for candidates whose first action pushes +x."""
 
-    def imagine(self, state, actions):
-        rewards = super().imagine(state, actions)
+    def imagine(self, state, actions, *, step=None):
+        rewards = super().imagine(state, actions, step=step)
         bad = actions[..., 0, 0] > 0.0
         return torch.where(
             bad.unsqueeze(-1), torch.full_like(rewards, float("nan")), rewards
@@ -532,13 +510,14 @@ class NaNEnv(FastPointMassEnv):
 
 
 def test_nan_costs_never_elite_and_reported():
+    """NaN costs are never elites nor executed, are counted and warned about once."""
     planner = ICEMPlanner(NaNEnv(), **SMALL, execute="best", seed=0)
     with pytest.warns(RuntimeWarning, match="NaN"):
         action = planner(start_td())["action"]
     assert planner.nan_cost_count > 0 and planner.last_nan_cost_count > 0
     assert float(action[0]) <= 0.0
     plan = planner.last_plan
-    top = plan["costs"][0].argsort()[: planner.num_elites]
+    top = plan["costs"][0].argsort()[: planner.config.num_elites]
     assert torch.isfinite(plan["costs"][0, top]).all()
     assert (plan["actions"][0, top, 0, 0] <= 0.0).all()
     count = planner.nan_cost_count
@@ -549,6 +528,7 @@ def test_nan_costs_never_elite_and_reported():
 
 
 def test_collector_policy_with_init_tracker():
+    """As a collector policy, the planner resets exactly where InitTracker flags a new episode."""
     from torchrl.collectors import Collector
 
     env = TransformedEnv(RealPointMass(), StepCounter(max_steps=4))
@@ -576,21 +556,48 @@ def test_collector_policy_with_init_tracker():
 
 @pytest.mark.slow
 def test_compiled_matches_eager():
+    """A torch.compile'd imagined step plans the same actions as the eager one."""
     tiny = {"planning_horizon": 4, "num_samples": 8, "num_elites": 3, "iterations": 2}
     eager = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=False)
     compiled = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=True)
-    assert compiled._compile_kwargs == {} and eager._compile_kwargs is None
-    stepwise = ICEMPlanner(
-        FastPointMassEnv(), **tiny, seed=3, compile=True, compile_scope="step"
-    )
+    assert compiled.compiled and not eager.compiled
     td = start_td()
-    for _ in range(2):
-        action = eager(td.clone())["action"]
-        torch.testing.assert_close(compiled(td.clone())["action"], action)
-        torch.testing.assert_close(stepwise(td.clone())["action"], action)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback to eager
+        for _ in range(2):
+            action = eager(td.clone())["action"]
+            torch.testing.assert_close(compiled(td.clone())["action"], action)
+
+
+def test_compile_options_reach_torch_compile(monkeypatch):
+    """compile=dict passes its items to torch.compile; the compiled step is the one used."""
+    seen, calls = [], []
+
+    def fake_compile(fn, **kwargs):
+        seen.append(kwargs)
+
+        def compiled(*args):
+            calls.append(1)
+            return fn(*args)
+
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    tiny = {"planning_horizon": 4, "num_samples": 8, "num_elites": 3, "iterations": 2}
+    planner = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile={"mode": "x"})
+    assert planner.compiled and seen == [{"mode": "x"}]
+    eager = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=False)
+    assert len(seen) == 1 and not eager.compiled
+    td = start_td()
+    torch.testing.assert_close(planner(td.clone())["action"], eager(td.clone())["action"])
+    assert len(calls) == 2 * 4  # iterations x horizon steps
+    # The env.rollout path has no step to compile.
+    assert not ICEMPlanner(PointMassModelEnv(), **tiny, compile=True).compiled
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch):
+    """If compiling fails, the planner warns once and plans eagerly with the same result."""
+
     def broken_compile(fn, **kwargs):
         def compiled(*args):
             raise RuntimeError("no C++ compiler")
@@ -623,49 +630,64 @@ def _object_spec(num_objects: int = 2):
     )
 
 
-def test_gnn_model_env_fast_path_matches_rollout(monkeypatch):
+def _rollout_only(env_cls):
+    """A subclass of an ObjectCentricModelEnv class that hides the ImaginationEnv protocol."""
+
+    class RolloutOnly(env_cls):
+        imagine = None  # not an ImaginationEnv: planned through env.rollout
+
+    return RolloutOnly
+
+
+def _gnn_env(reward, rollout_only: bool = False):
+    """A 3-member GNN model env with ``reward`` (optionally without the fast path)."""
     from ceeus_torchrl.envs import ObjectCentricModelEnv
     from ceeus_torchrl.models import GNNEnsemble
-    from ceeus_torchrl.rewards import EnsembleDisagreementReward, StackReward
 
     torch.manual_seed(0)
     model = GNNEnsemble(
         agent_dim=10, object_dim=12, action_dim=4, hidden=16, ensemble_size=3
     )
-    spec = _object_spec()
-    real = spec.rand()
-    kwargs = {"planning_horizon": 5, "num_samples": 12, "num_elites": 4, "seed": 0}
-    for reward in (EnsembleDisagreementReward(), StackReward()):
-        env = ObjectCentricModelEnv(
-            WorldModelWrapper(model, reward),
-            state_spec=spec,
-            action_spec=Bounded(-1.0, 1.0, (4,)),
-        )
-        fast = ICEMPlanner(env, **kwargs)
-        slow = ICEMPlanner(env, **kwargs, use_fast_path=False)
-        # The step-wise loop of compile_scope="step", without the compile cost.
-        monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
-        stepwise = ICEMPlanner(env, **kwargs, compile=True, compile_scope="step")
-        assert fast.use_fast_path and not slow.use_fast_path
-        for _ in range(2):
-            action = fast(real.clone())["action"]
-            torch.testing.assert_close(action, slow(real.clone())["action"])
-            torch.testing.assert_close(action, stepwise(real.clone())["action"])
-        assert stepwise._compiled_step is not None
-
-
-def test_matmul_dtype_option():
-    from ceeus_torchrl.envs import ObjectCentricModelEnv
-    from ceeus_torchrl.models import GNNEnsemble
-    from ceeus_torchrl.rewards import EnsembleDisagreementReward
-
-    torch.manual_seed(0)
-    model = GNNEnsemble(agent_dim=10, object_dim=12, action_dim=4, hidden=16, ensemble_size=3)
-    env = ObjectCentricModelEnv(
-        WorldModelWrapper(model, EnsembleDisagreementReward()),
+    cls = _rollout_only(ObjectCentricModelEnv) if rollout_only else ObjectCentricModelEnv
+    return cls(
+        WorldModelWrapper(model, reward),
         state_spec=_object_spec(),
         action_spec=Bounded(-1.0, 1.0, (4,)),
     )
+
+
+def test_gnn_model_env_fast_path_matches_rollout(monkeypatch):
+    """On a GNN model env, the fast path, its step-wise (compiled) form and env.rollout agree."""
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward, TaskReward
+
+    real = _object_spec().rand()
+    kwargs = {"planning_horizon": 5, "num_samples": 12, "num_elites": 4, "seed": 0}
+    # The step the planner compiles, without the compile cost.
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
+    for make_reward in (
+        EnsembleDisagreementReward,
+        lambda: TaskReward("stack", env="construction"),
+    ):
+        env = _gnn_env(make_reward())
+        fast = ICEMPlanner(env, **kwargs)
+        stepwise = ICEMPlanner(env, **kwargs, compile=True)
+        assert fast.fast_path and not fast.compiled and stepwise.compiled
+        rollout_env = _gnn_env(make_reward(), rollout_only=True)
+        slow = ICEMPlanner(rollout_env, **kwargs)
+        assert not slow.fast_path
+        for _ in range(2):
+            action = fast(real.clone())["action"]
+            torch.testing.assert_close(action, stepwise(real.clone())["action"])
+            # env.rollout does not reset the reward context: do it as a reset would.
+            rollout_env.reset(real.clone())
+            torch.testing.assert_close(action, slow(real.clone())["action"])
+
+
+def test_matmul_dtype_option():
+    """matmul_dtype float32 changes nothing, bfloat16 plans in bounds, bad values are refused."""
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward
+
+    env = _gnn_env(EnsembleDisagreementReward())
     real = _object_spec().rand()
     kwargs = {"planning_horizon": 5, "num_samples": 12, "num_elites": 4, "seed": 0}
     default = ICEMPlanner(env, **kwargs)(real.clone())["action"]
@@ -681,7 +703,7 @@ def test_matmul_dtype_option():
     with pytest.raises(ValueError, match="reduced-precision"):
         ICEMPlanner(_two_member_env(), **kwargs, matmul_dtype="bfloat16")
     with pytest.raises(ValueError, match="prepared"):
-        ICEMPlanner(FastPointMassEnv(), **kwargs, matmul_dtype="bfloat16")
+        ICEMPlanner(PointMassModelEnv(), **kwargs, matmul_dtype="bfloat16")
 
 
 class _LinearMembers(torch.nn.Module):
@@ -702,7 +724,7 @@ class _PerMemberHeight(torch.nn.Module):
         return agent[..., :1]  # [*B, E, 1], per member
 
 
-def _two_member_env():
+def _two_member_env(rollout_only: bool = False):
     """Member 0 moves the agent by +action, member 1 by -3 x action; reward = height."""
     from ceeus_torchrl.envs import ObjectCentricModelEnv
     from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS
@@ -713,53 +735,65 @@ def _two_member_env():
         [AGENT_OBS, OBJECTS_OBS],
     )
     reward = TensorDictModule(_PerMemberHeight(), [AGENT_OBS], ["reward"])
-    return ObjectCentricModelEnv(
+    cls = _rollout_only(ObjectCentricModelEnv) if rollout_only else ObjectCentricModelEnv
+    return cls(
         WorldModelWrapper(transition, reward),
         state_spec=_object_spec(),
         action_spec=Bounded(-1.0, 1.0, (4,)),
     )
 
 
-def test_ensemble_costs_are_member_means():
+@pytest.mark.parametrize("rollout_only", [False, True])
+def test_ensemble_costs_are_member_means(rollout_only):
+    """Members disagree on the action's sign: the planner follows their mean."""
     # Member 0 says +action raises the reward, member 1 (3x stronger) says the
     # opposite: the member mean favours negative actions.
-    env = _two_member_env()
+    env = _two_member_env(rollout_only)
     assert env.ensemble_size == 2
-    for fast in (True, False):
-        planner = ICEMPlanner(
-            env,
-            planning_horizon=4,
-            num_samples=32,
-            num_elites=5,
-            seed=0,
-            use_fast_path=fast,
-        )
-        action = planner(_object_spec().zero())["action"]
-        assert float(action[0]) < -0.5
+    planner = ICEMPlanner(
+        env, planning_horizon=4, num_samples=32, num_elites=5, seed=0
+    )
+    assert planner.fast_path is not rollout_only and planner.ensemble_size == 2
+    action = planner(_object_spec().zero())["action"]
+    assert float(action[0]) < -0.5
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_ensemble_reduction_step_vs_trajectory(fast):
-    env = _two_member_env()
-    horizon = 4
-    actions = torch.ones(1, 2, horizon, 4)
-    actions[0, 1] = -1.0  # constant +1 and constant -1
-    td = _object_spec().zero().unsqueeze(0)
+def _member_heights(actions: torch.Tensor) -> torch.Tensor:
+    """Heights ``[..., H, E]`` of the two members of ``_two_member_env`` from height 0."""
+    climb = actions[..., 0].cumsum(-1)
+    return torch.stack((climb, -3.0 * climb), -1)
+
+
+@pytest.mark.parametrize("rollout_only", [False, True])
+def test_per_member_rewards_are_reduced_per_member(rollout_only):
+    """Per-member rewards: each member's trajectory is reduced, then members are averaged."""
+    env = _two_member_env(rollout_only)
+    td = _object_spec().zero()
+    small = {"planning_horizon": 4, "num_samples": 16, "num_elites": 4, "iterations": 2}
     costs = {}
-    for mode in ("step", "trajectory"):
-        planner = ICEMPlanner(
-            env,
-            planning_horizon=horizon,
-            num_samples=4,
-            num_elites=2,
-            cost_along_trajectory="best",
-            ensemble_reduction=mode,
-            use_fast_path=fast,
-        )
-        costs[mode] = planner._make_evaluator(td, 1)(actions)
-    # Member heights after t steps: t*a and -3*t*a.  "step": best step of the
-    # member mean (-t*a); "trajectory": mean over members of each one's best.
-    torch.testing.assert_close(costs["step"], torch.tensor([[1.0, -4.0]]))
-    torch.testing.assert_close(costs["trajectory"], torch.tensor([[-0.5, -5.5]]))
-    with pytest.raises(ValueError, match="ensemble_reduction"):
-        ICEMPlanner(env, ensemble_reduction="median")
+    for mode in ("best", "sum"):
+        planner = ICEMPlanner(env, **small, cost_along_trajectory=mode, seed=0)
+        assert planner.fast_path is not rollout_only
+        planner(td.clone())
+        plan = planner.last_plan
+        heights = _member_heights(plan["actions"])  # [1, n, H, E]
+        if mode == "best":
+            per_member = -heights.amax(-2).mean(-1)
+            member_mean = -heights.mean(-1).amax(-1)
+        else:
+            per_member = -heights.sum(-2).mean(-1)
+            member_mean = -heights.mean(-1).sum(-1)
+        torch.testing.assert_close(plan["costs"], per_member)
+        costs[mode] = (per_member, member_mean)
+    # The reductions differ for "best" (max and mean do not commute), not for "sum".
+    assert (costs["best"][0] - costs["best"][1]).abs().min() > 0.1
+    torch.testing.assert_close(costs["sum"][0], costs["sum"][1])
+    # The helper is the env's model; with constant +1 / -1 actions over 4 steps
+    # the per-member costs are (-0.5, -5.5), the member-mean ones (1, -4).
+    actions = torch.ones(2, 4, 4)
+    actions[1] = -1.0
+    model = _two_member_env()
+    rewards = model.imagine(model.expand_state(td.expand(2)), actions)  # [2, H, E]
+    torch.testing.assert_close(rewards, _member_heights(actions))
+    torch.testing.assert_close(-rewards.amax(-2).mean(-1), torch.tensor([-0.5, -5.5]))
+    torch.testing.assert_close(-rewards.mean(-1).amax(-1), torch.tensor([1.0, -4.0]))

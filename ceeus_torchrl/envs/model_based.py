@@ -422,7 +422,11 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key, base = next(iter(self._state_shapes.items()))
+        from_real = tensordict.get(key).dim() == tensordict.batch_dims + len(base)
         work = self._state_td(tensordict)
+        if from_real:  # imagination starts here (e.g. env.rollout from a real state)
+            self._reset_reward_context({k: work.get(k) for k in self._needed})
         work.set(ACTION, tensordict.get(ACTION))
         work = self.world_model(work)
         out = work.select(*self._state_shapes)

@@ -13,6 +13,7 @@ rewards after the first ``done`` ignored.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import warnings
@@ -70,6 +71,17 @@ class ImaginationEnv(Protocol):
 
     def prepared(self, matmul_dtype: torch.dtype | None = None) -> AbstractContextManager: ...
 
+
+
+def _implements_imagination(env: EnvBase) -> bool:
+    """Whether ``env`` itself implements :class:`ImaginationEnv`.
+
+    Looked up statically (as Python 3.12's protocol check does), so that a
+    ``TransformedEnv``, which forwards attributes to its base env, plans
+    through ``env.rollout`` and its transforms on every Python version.
+    """
+    names = ("ensemble_size", "expand_state", "imagine_step", "imagine", "prepared")
+    return all(inspect.getattr_static(env, name, None) is not None for name in names)
 
 
 class _CompiledOrEager:
@@ -205,7 +217,7 @@ class ICEMPlanner(MPCPlannerBase):
         self.config = config
         self._cfg = config.resolved()
         self.reward_key = reward_key
-        self.fast_path = isinstance(env, ImaginationEnv)
+        self.fast_path = _implements_imagination(env)
         if ensemble_size is None:
             ensemble_size = getattr(env, "ensemble_size", 1)
         self.ensemble_size = int(ensemble_size)
