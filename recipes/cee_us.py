@@ -5,7 +5,9 @@ inside the GNN ensemble for the actions its members disagree about most, in
 the real MuJoCo env; the transitions go to a memory-mapped replay buffer in the
 run directory; the ensemble is retrained on all data; interaction metrics,
 losses and timings are logged. Checkpoints are atomic and a stopped run
-resumes where its last checkpoint left it.
+resumes where its last checkpoint left it. The config is
+``configs.FreePlayConfig`` with the paper's values from the library
+(``--cfg job`` prints it).
 
     python recipes/cee_us.py env=construction               # paper settings
     python recipes/cee_us.py env=playground budget=smoke    # minutes on a CPU
@@ -23,6 +25,7 @@ import utils
 import time
 from pathlib import Path
 
+import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -31,61 +34,47 @@ from torchrl.collectors import Collector, RandomPolicy
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
+from ceeus_torchrl.tasks import get_task
 
-def validate(cfg: DictConfig) -> None:
-    utils.validate_common(cfg)
-    utils.validate_env(cfg.env)
-    for key in ("iterations", "episodes_per_iteration", "episode_length"):
-        utils.positive_int(cfg.env, key, "env.")
-    for key in ("checkpoint_every", "plot_every", "video_steps"):
-        utils.positive_int(cfg, key, "")
-    utils.validate_model(cfg.model)
-    utils.check(cfg.logger in ("csv", "tensorboard", "wandb"), "logger", cfg.logger,
-                "'csv', 'tensorboard' or 'wandb'")
-    utils.check(cfg.policy in ("icem", "random"), "policy", cfg.policy, "'icem' or 'random'")
-    utils.check(cfg.wall_check in ("position", "original"), "wall_check", cfg.wall_check,
-                "'position' or 'original'")
-    utils.check(cfg.resume in ("auto", True, False), "resume", cfg.resume,
-                "auto, true or false")
-    utils.check(isinstance(cfg.video, bool), "video", cfg.video, "true or false")
-    utils.check(utils.is_int(cfg.heldout_episodes) and cfg.heldout_episodes >= 0,
-                "heldout_episodes", cfg.heldout_episodes, "an integer >= 0")
-    utils.check(utils.is_int(cfg.heldout_seed) and cfg.heldout_seed >= 0, "heldout_seed",
-                cfg.heldout_seed, "an integer >= 0")
+# The schema and the env / model options, generated from the library's registries.
+configs.register_free_play()
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="cee_us")
-def main(cfg: DictConfig) -> None:
-    validate(cfg)
+def main(raw: DictConfig) -> None:
     # Hydra's job directory: output_dir, or output_dir/<job number> under --multirun.
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     resume = utils.find_resume_state(run_dir)
     resume_state = None
     if resume is not None:
-        if cfg.resume is False:
+        if raw.resume is False:
             raise utils.ConfigError(
                 f"config value resume=false is invalid: {run_dir} already holds a run; "
                 "resume it (resume=auto or true) or choose another output_dir"
             )
         resume_state = utils.read_resume_state(resume)
-        cfg = utils.resumed_config(cfg, resume_state["config"], HydraConfig.get().overrides.task)
-    elif cfg.resume is True:
+        raw = utils.resumed_config(raw, resume_state["config"], HydraConfig.get().overrides.task)
+    elif raw.resume is True:
         raise FileNotFoundError(f"resume=true but {run_dir} holds no checkpoint to resume from")
+    cfg: configs.FreePlayConfig = configs.load(raw)  # exits naming the key of a bad value
     if cfg.video:
         utils.require_rendering("video=true")
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
     utils.seed_everything(cfg.seed)
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
 
     # Environment, world model, intrinsic reward, model env and planner.
-    env = utils.make_env(cfg.env, task="free_play", device=device, seed=cfg.seed)
+    task = get_task(cfg.env.name, "free_play")
+    env = utils.make_env(cfg.env.name, "free_play", device=device, seed=cfg.seed,
+                         max_episode_steps=cfg.env.episode_length, **cfg.env.env_kwargs())
     model = utils.make_world_model(cfg.model, env).to(device)
-    trainer = utils.make_trainer(cfg.model, model, seed=cfg.seed)
+    trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
     reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
-    planner = utils.make_planner(cfg.planner, env, model, reward, seed=cfg.seed,
-                                 phase=f"{cfg.env.name}_free_play")
+    planner = utils.make_planner(configs.planner_config(cfg.planner, task), env, model, reward,
+                                 seed=cfg.seed, compile=cfg.planner.compile,
+                                 matmul_dtype=cfg.planner.matmul_dtype)
 
     steps_per_iteration = cfg.env.episodes_per_iteration * cfg.env.episode_length
     total_steps = cfg.env.iterations * steps_per_iteration
@@ -95,9 +84,12 @@ def main(cfg: DictConfig) -> None:
             total_steps, scratch_dir=run_dir / "buffer_storage", existsok=True
         )
     )
-    heldout = utils.heldout_episodes(
-        cfg.env, cfg.heldout_episodes, device=device, seed=cfg.heldout_seed
-    )
+    # A fixed held-out set for the model's test loss, collected once per run.
+    heldout = None
+    if cfg.heldout_episodes > 0:
+        heldout = task.heldout_episodes(cfg.heldout_episodes, cfg.heldout_seed,
+                                        max_episode_steps=cfg.env.episode_length,
+                                        **cfg.env.env_kwargs())
 
     start_iteration, history, logger_state, planner_state = 0, [], None, None
     if resume_state is not None:
@@ -136,8 +128,9 @@ def main(cfg: DictConfig) -> None:
         losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
         train_time = time.perf_counter() - t_train
 
+        interaction = task.interaction_metrics(env.base_env, data, wall_check=cfg.wall_check)
         metrics = {
-            **utils.interaction_metrics(env, data, wall_check=cfg.wall_check),
+            **{f"interaction/{k}": v for k, v in interaction.items()},
             **losses,
             **planner_stats,
             "time/simulation": collect_time - planner_stats["time/planning"],

@@ -6,12 +6,14 @@ Everything here composes library pieces; nothing of the library imports it.
 from __future__ import annotations
 
 import ctypes.util
+import dataclasses
 import math
 import os
 import shutil
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -19,134 +21,25 @@ import matplotlib
 # imports the named backend at import time, so never name a missing one.
 os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "disable")
 matplotlib.use("Agg")
-import logging  # noqa: E402
-
+import configs  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-_log = logging.getLogger(__name__)
+if TYPE_CHECKING:
+    from torchrl.envs import EnvBase, TransformedEnv
 
-PLANNER_KEYS = (
-    "planning_horizon",
-    "num_samples",
-    "num_elites",
-    "iterations",
-    "noise_beta",
-    "init_std",
-    "momentum",
-    "keep_elites",
-    "shift_elites",
-    "fraction_elites_reused",
-    "use_mean_actions",
-    "cost_along_trajectory",
-    "profile",
-    "execute",
-    "add_mean_sample",
-    "best_skip_first",
-    "shift_mean",
-    "shift_mode",
-    "elite_std_over_ensemble_copies",
-    "std_ddof",
-    "population_decay",
-    "noise_normalization",
-    "compile",
-    "matmul_dtype",
-)
+    from ceeus_torchrl.models import EnsembleTrainer, EnsembleWorldModel
+    from ceeus_torchrl.planners import ICEMConfig, ICEMPlanner
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
 
 class ConfigError(ValueError):
-    """A configuration value is missing or out of range."""
+    """A setting this run cannot use (a resume conflict, no CUDA, no rendering)."""
 
 
-def check(cond: bool, key: str, value, expected: str) -> None:
-    """Raise :class:`ConfigError` naming ``key`` unless ``cond`` holds."""
-    if not cond:
-        raise ConfigError(f"config value {key}={value!r} is invalid: expected {expected}")
-
-
-def is_int(value) -> bool:
-    """An integer that is not a bool."""
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def is_number(value) -> bool:
-    """An int or float that is not a bool."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def positive_int(cfg: Mapping, key: str, prefix: str) -> None:
-    """Check that ``cfg[key]`` is an integer >= 1."""
-    value = cfg[key]
-    check(
-        is_int(value) and value >= 1,
-        f"{prefix}{key}",
-        value,
-        "an integer >= 1",
-    )
-
-
-def validate_planner(cfg: Mapping) -> None:
-    """Check the planner section; raises :class:`ConfigError` naming the bad key."""
-    for key in ("planning_horizon", "num_samples", "num_elites", "iterations"):
-        positive_int(cfg, key, "planner.")
-    check(
-        cfg["num_elites"] <= cfg["num_samples"],
-        "planner.num_elites",
-        cfg["num_elites"],
-        f"at most planner.num_samples ({cfg['num_samples']})",
-    )
-    for key in ("noise_beta", "init_std", "momentum", "fraction_elites_reused"):
-        check(is_number(cfg[key]), f"planner.{key}", cfg[key], "a number")
-    check(cfg["noise_beta"] >= 0, "planner.noise_beta", cfg["noise_beta"], ">= 0")
-    check(cfg["init_std"] > 0, "planner.init_std", cfg["init_std"], "> 0")
-    check(
-        0.0 <= cfg["momentum"] < 1.0, "planner.momentum", cfg["momentum"], "in [0, 1)"
-    )
-    check(
-        0.0 <= cfg["fraction_elites_reused"] <= 1.0,
-        "planner.fraction_elites_reused",
-        cfg["fraction_elites_reused"],
-        "in [0, 1]",
-    )
-    check(
-        cfg["cost_along_trajectory"] in ("sum", "best"),
-        "planner.cost_along_trajectory",
-        cfg["cost_along_trajectory"],
-        "'sum' or 'best'",
-    )
-    check(
-        cfg["profile"] in ("paper", "original"),
-        "planner.profile",
-        cfg["profile"],
-        "'paper' or 'original'",
-    )
-    for key in ("keep_elites", "shift_elites", "use_mean_actions"):
-        check(isinstance(cfg[key], bool), f"planner.{key}", cfg[key], "true or false")
-    check(
-        cfg["matmul_dtype"] in ("float32", "bfloat16"),
-        "planner.matmul_dtype",
-        cfg["matmul_dtype"],
-        "'float32' or 'bfloat16'",
-    )
-
-
-def validate_common(cfg: DictConfig) -> None:
-    """Checks shared by both recipes: device, threads, planner."""
-    check(
-        cfg.device in ("auto", "cpu", "cuda") or str(cfg.device).startswith("cuda:"),
-        "device",
-        cfg.device,
-        "'auto', 'cpu', 'cuda' or 'cuda:N'",
-    )
-    if cfg.num_threads is not None:
-        positive_int(cfg, "num_threads", "")
-    check(is_int(cfg.seed) and cfg.seed >= 0, "seed", cfg.seed, "an integer >= 0")
-    validate_planner(cfg.planner)
-
-
-def hparams(cfg: DictConfig) -> dict[str, object]:
+def hparams(cfg: configs.RecipeConfig) -> dict[str, object]:
     """The config as flat scalar hparams (TensorBoard accepts no nesting, lists or None)."""
     return {k: v if isinstance(v, (int, float, str, bool)) else str(v)
             for k, v in flat_config(cfg).items()}
@@ -171,7 +64,7 @@ def require_rendering(what: str) -> None:
         )
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, state_dict: dict | None = None):
+def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | None = None):
     """The TorchRL logger of ``cfg.logger``, writing under ``run_dir/logs``."""
     from torchrl.record.loggers import get_logger
 
@@ -186,11 +79,6 @@ def make_logger(cfg: DictConfig, run_dir: Path, state_dict: dict | None = None):
 def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
-
-
-def planner_kwargs(cfg: Mapping) -> dict:
-    """The planner section as keyword arguments of :class:`ICEMPlanner`."""
-    return {key: cfg[key] for key in PLANNER_KEYS}
 
 
 def plot_history(history: list[dict], keys: Iterable[str], path: Path, title: str) -> None:
@@ -222,84 +110,22 @@ def save_gif(frames: list[np.ndarray], path: Path, fps: int = 25) -> None:
     )
 
 
-# ----------------------------------------------------------------- validation
-ENV_NAMES = ("playground", "construction")
-
-
-def validate_env(cfg: Mapping) -> None:
-    """Check the env section (names; object counts are checked by the envs)."""
-    check(cfg["name"] in ENV_NAMES, "env.name", cfg["name"], f"one of {ENV_NAMES}")
-
-
-def validate_model(cfg: Mapping) -> None:
-    """Check the model section."""
-    check(cfg["name"] in ("gnn", "mlp"), "model.name", cfg["name"], "'gnn' or 'mlp'")
-    for key in ("hidden", "num_layers", "ensemble_size"):
-        positive_int(cfg, key, "model.")
-    check(cfg["ensemble_size"] >= 2, "model.ensemble_size", cfg["ensemble_size"],
-          ">= 2 (disagreement needs at least two members)")
-    train = cfg["train"]
-    for key in ("batch_size", "epochs"):
-        positive_int(train, key, "model.train.")
-    for key in ("lr", "weight_decay", "adam_eps"):
-        check(is_number(train[key]), f"model.train.{key}", train[key], "a number")
-    check(train["lr"] > 0, "model.train.lr", train["lr"], "> 0")
-    check(train["weight_decay"] >= 0, "model.train.weight_decay", train["weight_decay"], ">= 0")
-    check(train["adam_eps"] > 0, "model.train.adam_eps", train["adam_eps"], "> 0")
-
-
 # ------------------------------------------------------------------ factories
-def make_env(cfg: Mapping, *, task: str, device: torch.device, seed: int,
-             num_objects: int | None = None, max_episode_steps: int | None = None,
-             **env_kwargs):
-    """The real env of ``cfg.name`` for ``task``, with ``InitTracker`` for the planner."""
+def make_env(env: str, task: str, *, device: torch.device, seed: int, max_episode_steps: int,
+             **env_kwargs) -> TransformedEnv:
+    """The real env ``env`` for ``task``, with ``InitTracker`` for the planner.
+
+    ``env_kwargs``: the env's own arguments (``objects=`` or ``num_blocks=``,
+    ``reward_form=``, ...).
+    """
     from torchrl.envs import InitTracker, TransformedEnv
 
     from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
 
-    steps = max_episode_steps or cfg["episode_length"]
-    if cfg["name"] == "playground":
-        objects = list(cfg["objects"])
-        if num_objects is not None and num_objects != len(objects):
-            _log.warning("env.objects has %d objects but %d are asked for: using %s",
-                         len(objects), num_objects, playground_objects(num_objects))
-            objects = playground_objects(num_objects)
-        base = PlaygroundEnv(objects, task, seed=seed, max_episode_steps=steps, device=device,
-                             **env_kwargs)
-    else:
-        blocks = num_objects if num_objects is not None else cfg["num_blocks"]
-        base = ConstructionEnv(blocks, task, seed=seed, max_episode_steps=steps, device=device,
-                               **env_kwargs)
+    env_class = {"playground": PlaygroundEnv, "construction": ConstructionEnv}[env]
+    base = env_class(task=task, seed=seed, max_episode_steps=max_episode_steps, device=device,
+                     **env_kwargs)
     return TransformedEnv(base, InitTracker())
-
-
-def task_episode_length(task: Mapping, num_objects: int) -> int:
-    """The task's episode length; push's ``null`` means the original's 500, or 700 above 5 objects."""
-    if task["episode_length"] is not None:
-        return task["episode_length"]
-    return 700 if num_objects > 5 else 500
-
-
-def task_env_forms(task: Mapping) -> dict[str, str]:
-    """The env's reward (and, for push, success) form of the task config."""
-    forms = {"reward_form": task["reward_form"]}
-    if "success_form" in task:
-        check(task["success_form"] in ("paper", "original"), "task.success_form",
-              task["success_form"], "'paper' or 'original'")
-        forms["success_form"] = task["success_form"]
-    return forms
-
-
-def playground_objects(n: int) -> list[str]:
-    """A PLAYGROUND object list of ``n`` objects: the free-play four, then the push6 mix.
-
-    4 gives one of each type; 6 gives the original push6 set (1 cube, 1 light
-    cube, 2 cylinders, 2 pyramids); other counts cycle through the types.
-    """
-    if n == 6:
-        return ["cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"]
-    types = ["cube", "cube_light", "cylinder", "pyramid"]
-    return [types[i % 4] for i in range(n)]
 
 
 def env_dims(env) -> dict[str, int]:
@@ -314,81 +140,48 @@ def env_dims(env) -> dict[str, int]:
     }
 
 
-def make_world_model(cfg: Mapping, env):
-    """The GNN ensemble, or the MLP baseline for the env's object count."""
+def make_world_model(section: configs.ModelSection, env: EnvBase) -> EnsembleWorldModel:
+    """The GNN ensemble, or the MLP baseline for the env's object count, of the model section."""
     from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble
 
-    dims = env_dims(env)
-    common = {"hidden": cfg["hidden"], "num_layers": cfg["num_layers"],
-              "ensemble_size": cfg["ensemble_size"], "init": cfg["init"]}
-    if cfg["name"] == "gnn":
-        return GNNEnsemble(**dims, message_passing_rounds=cfg["message_passing_rounds"],
-                           **common)
+    kwargs = {k: v for k, v in dataclasses.asdict(section).items() if k not in ("name", "train")}
+    if section.name == "gnn":
+        return GNNEnsemble(**env_dims(env), **kwargs)
     num_objects = env.observation_spec["objects", "observation"].shape[-2]
-    return MLPEnsemble(**dims, num_objects=num_objects, **common)
+    return MLPEnsemble(**env_dims(env), num_objects=num_objects, **kwargs)
 
 
-def make_planner(cfg: Mapping, env, model, reward, *, phase: str, seed: int, **kwargs):
-    """iCEM over the model env built from ``env``'s specs and ``WorldModelWrapper(model, reward)``.
-
-    ``phase`` names the setting of :func:`icem_settings` (``"push"``,
-    ``"construction_free_play"``, ...). With ``planner.profile=original`` the
-    original code's values for that phase (``method.md`` D4, D5) replace the
-    paper's values of the config.
-    """
+def make_planner(config: ICEMConfig, env: EnvBase, model: EnsembleWorldModel, reward: torch.nn.Module,
+                 *, seed: int, compile: bool, matmul_dtype: str) -> ICEMPlanner:
+    """iCEM with ``config`` over the model env of ``env``'s specs and ``WorldModelWrapper(model, reward)``."""
     from torchrl.modules import WorldModelWrapper
 
     from ceeus_torchrl.envs import ObjectCentricModelEnv
-    from ceeus_torchrl.planners import ICEMPlanner, icem_settings
+    from ceeus_torchrl.planners import ICEMPlanner
 
-    settings = planner_kwargs(cfg)
-    if settings["profile"] == "original":
-        paper, original = icem_settings(phase), icem_settings(phase, "original")
-        settings.update({k: v for k, v in original.items() if paper.get(k) != v})
     model_env = ObjectCentricModelEnv.from_env(env, WorldModelWrapper(model, reward))
-    return ICEMPlanner(model_env, **settings, seed=seed, **kwargs)
+    return ICEMPlanner(model_env, config, seed=seed, compile=compile, matmul_dtype=matmul_dtype)
 
 
-def task_reward_context(task: Mapping, env) -> dict:
-    """Task-reward arguments from the task config and the real env's set-up."""
-    name = task["name"]
-    if name == "flip":
-        return {"initial_gripper_pos": torch.as_tensor(env.base_env.initial_gripper_pos,
-                                                       dtype=torch.float32)}
-    if name == "throw":
-        return {"height_threshold": float(env.base_env.height_offset),
-                "form": task["reward_form"]}
-    if name == "push":
-        return {"form": task["reward_form"]}
-    return {}
-
-
-def make_disagreement_reward(cfg: Mapping, model):
+def make_disagreement_reward(section: configs.IntrinsicRewardSection,
+                             model: EnsembleWorldModel) -> EnsembleDisagreementReward:
     """The intrinsic reward; normalised units read the model's target normaliser scales."""
     from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
-    check(cfg["disagreement"] in ("std", "var"), "intrinsic_reward.disagreement",
-          cfg["disagreement"], "'std' or 'var'")
-    check(cfg["space"] in ("raw", "normalized"), "intrinsic_reward.space", cfg["space"],
-          "'raw' or 'normalized'")
     scales = {}
-    if cfg["space"] == "normalized":
+    if section.space == "normalized":
         # The model's output (delta) normaliser scales, updated in place by training.
         scales = {"agent_scale": model.module.agent_delta_norm.scale,
                   "object_scale": model.module.object_delta_norm.scale}
-    return EnsembleDisagreementReward(cfg["disagreement"], cfg["space"], **scales)
+    return EnsembleDisagreementReward(section.disagreement, section.space, **scales)
 
 
-def make_trainer(cfg: Mapping, model, *, seed: int):
+def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
+                 seed: int) -> EnsembleTrainer:
     """The ensemble trainer with the model section's training settings."""
     from ceeus_torchrl.models import EnsembleTrainer
 
-    train = cfg["train"]
-    return EnsembleTrainer(
-        model, lr=float(train["lr"]), weight_decay=float(train["weight_decay"]),
-        batch_size=train["batch_size"], epochs=train["epochs"],
-        adam_eps=float(train["adam_eps"]), normalizer_mode=train["normalizer"], seed=seed,
-    )
+    return EnsembleTrainer(model, **dataclasses.asdict(train), seed=seed)
 
 
 def train_metrics(result) -> dict[str, float]:
@@ -436,52 +229,6 @@ class PlannerMonitor:
 
 
 # ------------------------------------------------------------------ free play
-def heldout_episodes(cfg: Mapping, episodes: int, *, device: torch.device, seed: int):
-    """A fixed held-out set for the model's test loss, collected once per run.
-
-    PLAYGROUND: the original's directed random policy that pushes objects
-    (``environments.md`` §1.7). CONSTRUCTION: uniform random actions (the
-    original ships no generator for its construction test set).
-    """
-    if episodes == 0:
-        return None
-    if cfg["name"] == "playground":
-        from ceeus_torchrl.metrics import directed_random_episodes
-
-        return directed_random_episodes(
-            episodes, seed, objects=list(cfg["objects"]), max_episode_steps=cfg["episode_length"]
-        )
-    env = make_env(cfg, task="free_play", device=torch.device("cpu"), seed=seed)
-    generator = torch.Generator().manual_seed(seed)
-    low, high = env.action_spec.space.low, env.action_spec.space.high
-
-    def policy(td):
-        a = torch.rand(env.action_spec.shape, generator=generator)
-        return td.set("action", low + (high - low) * a)
-
-    data = torch.stack(
-        [env.rollout(cfg["episode_length"], policy, break_when_any_done=False)
-         for _ in range(episodes)]
-    )
-    env.close()
-    return data
-
-
-def interaction_metrics(env, data, *, wall_check: str) -> dict[str, float]:
-    """The env's free-play interaction metrics, prefixed with ``interaction/``."""
-    from ceeus_torchrl.envs import PlaygroundEnv
-    from ceeus_torchrl.metrics import (
-        construction_interaction_metrics,
-        playground_interaction_metrics,
-    )
-
-    if isinstance(env.base_env, PlaygroundEnv):
-        metrics = playground_interaction_metrics(data, wall_check=wall_check)
-    else:
-        metrics = construction_interaction_metrics(data, height_offset=env.base_env.height_offset)
-    return {f"interaction/{k}": v for k, v in metrics.items()}
-
-
 def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
     keys = sorted(k for k in history[-1] if k.startswith("interaction/"))
     plot_history(history, keys, path, f"CEE-US free play ({env_name}): interaction metrics")
@@ -552,7 +299,7 @@ def _set_rng_state(state: Mapping, env) -> None:
     env.base_env.set_rng_state(state["env"])
 
 
-def save_checkpoint(run_dir: Path, iteration: int, *, config: DictConfig, history, model,
+def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayConfig, history, model,
                     trainer, planner, env, buffer, logger=None) -> None:
     """Write the world-model checkpoint and the full resume state, both atomically.
 
@@ -583,7 +330,7 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: DictConfig, histor
     state = {
         "format": "ceeus_torchrl/free_play_resume/1",
         "env": env_name,
-        "config": OmegaConf.to_container(config, resolve=True),
+        "config": dataclasses.asdict(config),
         "iteration": iteration,
         "history": history,
         "model": model.state_dict(),
@@ -617,10 +364,13 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
     return out
 
 
-def flat_config(cfg) -> dict[str, object]:
-    """The resolved config as ``{"a.b.c": value}`` (lists and ``None`` kept)."""
-    tree = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
-    return _flatten(tree)
+def flat_config(cfg: object) -> dict[str, object]:
+    """A config (dataclasses, DictConfig or dict) as ``{"a.b.c": value}`` (lists and ``None`` kept)."""
+    if dataclasses.is_dataclass(cfg):
+        cfg = dataclasses.asdict(cfg)
+    elif isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    return _flatten(cfg)
 
 
 def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) -> DictConfig:
@@ -646,10 +396,12 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
             "cannot resume the run in output_dir with different settings (start a new "
             "output_dir instead):\n  " + "\n  ".join(conflicts)
         )
-    merged = OmegaConf.create(dict(saved))
+    try:
+        merged = configs.free_play_node(saved)
+    except Exception as err:  # noqa: BLE001 - any mismatch means an older recipe's run
+        raise ConfigError(f"the run's saved config does not fit this recipe: {err}") from err
     for key in RESUMABLE_KEYS:
-        if key in cfg:
-            merged[key] = cfg[key]
+        merged[key] = cfg[key]
     return merged
 
 

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import inspect
 import os
 
 import pytest
@@ -13,8 +14,11 @@ from ceeus_torchrl.models import (
     EnsembleLinear,
     EnsembleMLP,
     EnsembleTrainer,
+    EnsembleWorldModel,
     GNNEnsemble,
+    GNNEnsembleNet,
     MLPEnsemble,
+    MLPEnsembleNet,
     RunningNormalizer,
     build_world_model,
     ensemble_init_,
@@ -22,6 +26,7 @@ from ceeus_torchrl.models import (
     off_diagonal,
     read_transitions,
     save_world_model,
+    training_preset,
 )
 
 E = 5
@@ -152,7 +157,7 @@ def test_normalizer_stats_in_state_dict():
 
 # -------------------------------------------------------------------- GNN
 def _reference_gnn(net, agent, objects, static, action):
-    """Plain per-edge CEE-US GNN (method.md §2.2) on the same parameters, member loop."""
+    """Plain per-edge CEE-US GNN (docs/method.md) on the same parameters, member loop."""
     outs_g, outs_x = [], []
     b, e, n, _ = objects.shape
     if action.dim() == 2:
@@ -338,6 +343,52 @@ def test_mlp_ensemble_fixed_object_count():
         model.module(agent, objects, static, action)
 
 
+def test_wrappers_take_their_nets_signature():
+    for wrapper, net_class in ((GNNEnsemble, GNNEnsembleNet), (MLPEnsemble, MLPEnsembleNet)):
+        assert issubclass(wrapper, EnsembleWorldModel) and wrapper.net_class is net_class
+        assert inspect.signature(wrapper) == inspect.signature(net_class)
+    gnn = GNNEnsemble(4, 6, 2, 3, 8, 1, 3, 2, layer_norm_eps=1e-3)
+    assert isinstance(gnn.module, GNNEnsembleNet) and gnn.ensemble_size == 3
+    assert gnn.config["message_passing_rounds"] == 2 and gnn.config["layer_norm_eps"] == 1e-3
+    mlp = MLPEnsemble(4, 6, 2, 3, 0, 8, 2, 4, activation="relu")
+    assert mlp.num_objects == 3 and mlp.ensemble_size == 4
+    assert mlp.in_keys == [AGENT_OBS, OBJECTS_OBS, ACTION]
+    with pytest.raises(TypeError):
+        GNNEnsemble(4, 6, 2, hiden=8)
+
+
+def test_saved_config_layout_is_unchanged():
+    """Configs as checkpoints store them (this layout must keep loading)."""
+    gnn = {
+        "class": "GNNEnsemble", "agent_dim": 4, "object_dim": 6, "action_dim": 2,
+        "static_dim": 3, "hidden": 8, "num_layers": 2, "ensemble_size": 5,
+        "message_passing_rounds": 1, "init": "truncated_normal", "layer_norm_eps": 1e-5,
+        "normalizer_count_init": 0, "normalizer_ddof": 0,
+    }
+    mlp = {
+        "class": "MLPEnsemble", "agent_dim": 4, "object_dim": 6, "action_dim": 2,
+        "num_objects": 4, "static_dim": 3, "hidden": 8, "num_layers": 3,
+        "ensemble_size": 5, "activation": "silu", "layer_norm": False,
+        "init": "truncated_normal", "normalizer_count_init": 0, "normalizer_ddof": 0,
+    }
+    for config in (gnn, mlp):
+        model = build_world_model(config)
+        assert model.config == config
+        assert list(model.config) == list(config)
+
+
+@pytest.mark.parametrize("kind", ["gnn", "mlp"])
+def test_model_presets_use_the_paper_widths(kind):
+    wrapper = GNNEnsemble if kind == "gnn" else MLPEnsemble
+    for env in ("playground", "construction"):
+        model = wrapper.preset(env, ensemble_size=2)
+        assert model.config["hidden"] == training_preset(env, kind).hidden
+        assert model.ensemble_size == 2
+    assert MLPEnsemble.preset("playground").num_objects == 4
+    with pytest.raises(ValueError, match="env must be one of"):
+        wrapper.preset("mars")
+
+
 # --------------------------------------------------------------- training
 def _synthetic_transitions(num: int, n: int = 3, seed: int = 0) -> TensorDict:
     """PLAYGROUND-like data: a damped point agent pushes discs (smooth soft contact) that glide."""
@@ -450,6 +501,49 @@ def test_training_beats_no_change_baseline_synthetic():
     assert res.train_loss_per_epoch[-1].mean() < res.train_loss_per_epoch[0].mean()
 
 
+@pytest.mark.parametrize("kind", ["gnn", "mlp"])
+def test_trainer_preset_applies_the_normalizer_mode(kind):
+    """The recipe's normaliser modes: running on PLAYGROUND, full buffer on CONSTRUCTION."""
+    expected = {"playground": "running", "construction": "full_buffer"}
+    for env, mode in expected.items():
+        preset = training_preset(env, kind)
+        assert preset.normalizer_mode == mode
+        wrapper = GNNEnsemble if kind == "gnn" else MLPEnsemble
+        model = wrapper.preset(env, hidden=8)
+        trainer = EnsembleTrainer.preset(model, env)
+        assert trainer.normalizer_mode == mode
+        assert trainer.hparams == preset.trainer_kwargs()
+        assert EnsembleTrainer.preset(model.module, env).normalizer_mode == mode
+        assert EnsembleTrainer.preset(model, env, normalizer_mode="running").normalizer_mode == "running"
+    # The mode changes what fit() does: full_buffer forgets the old statistics.
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=8)
+    trainer = EnsembleTrainer.preset(model, "construction", epochs=0)
+    trainer.fit(_synthetic_transitions(50, seed=0))
+    second = _synthetic_transitions(50, seed=1)
+    trainer.fit(second)
+    torch.testing.assert_close(
+        model.module.agent_norm.mean, second[AGENT_OBS].double().mean(0)
+    )
+
+
+def test_training_presets_match_the_paper():
+    """Tables S2/S7 (the recipes read their model sizes from these presets)."""
+    paper = {
+        ("gnn", "playground"): (64, 1e-4, 5e-5, 125, 25),
+        ("gnn", "construction"): (128, 1e-5, 1e-3, 125, 25),
+        ("mlp", "playground"): (128, 1e-4, 5e-5, 128, 50),
+        ("mlp", "construction"): (256, 1e-4, 5e-5, 256, 50),
+    }
+    for (kind, env), values in paper.items():
+        p = training_preset(env, kind)
+        assert (p.hidden, p.lr, p.weight_decay, p.batch_size, p.epochs) == values
+        assert p.adam_eps == 1e-4
+    with pytest.raises(ValueError, match="model must be one of"):
+        training_preset("playground", "transformer")
+    with pytest.raises(AttributeError):
+        training_preset("playground").lr = 1.0  # frozen
+
+
 def _playground_transitions(episodes: int, seed: int) -> TensorDict:
     from torchrl.envs.utils import step_mdp
 
@@ -537,6 +631,23 @@ def test_save_load_roundtrip(tmp_path):
         )
 
 
+def test_load_checks_env_object_count_and_corrupt_files(tmp_path):
+    """load_world_model refuses a model of another env, an MLP for a new count and a bad file."""
+    mlp = MLPEnsemble(4, 6, 2, num_objects=4, static_dim=3, hidden=16)
+    path = save_world_model(tmp_path / "mlp.pt", mlp, extra={"env": "playground"})
+    assert load_world_model(path, env="playground", num_objects=4).num_objects == 4
+    with pytest.raises(ValueError, match="trained in 'playground', not in 'construction'"):
+        load_world_model(path, env="construction")
+    with pytest.raises(ValueError, match="exactly 4 objects"):
+        load_world_model(path, num_objects=6)
+    gnn = save_world_model(tmp_path / "gnn.pt", GNNEnsemble(4, 6, 2, static_dim=3, hidden=16))
+    assert load_world_model(gnn, num_objects=6) is not None  # any count
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_world_model(bad)
+
+
 def test_no_grad_fast_path_equals_autograd_path():
     torch.manual_seed(0)
     model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=16)
@@ -601,14 +712,14 @@ def test_prepared_weights_follow_in_place_updates():
         with net.prepared():
             with net.prepared():  # nesting reuses the same weights
                 torch.testing.assert_close(net(agent, objects, static, action), before)
-                cached = net._prepared_weights
-            assert cached is not None and net._prepared_weights is cached
+                cached = net._prepared.weights
+            assert cached is not None and net._prepared.weights is cached
             # An in-place update (optimiser step, load_state_dict) invalidates them.
             net.edge_mlps[0].last.weight.mul_(1.5)
             net.node_mlps[0].first.bias.add_(0.1)
             inside = net(agent, objects, static, action)
-            assert net._prepared_weights is not cached
-        assert net._prepared_weights is None
+            assert net._prepared.weights is not cached
+        assert net._prepared.weights is None
         after = net(agent, objects, static, action)
     for a, b in zip(inside, after, strict=True):
         torch.testing.assert_close(a, b)
@@ -657,7 +768,7 @@ def test_bfloat16_matmuls_stay_close_to_float32(rounds):
             ref = net(agent, objects, static, action)
         with net.prepared(matmul_dtype=torch.bfloat16):
             low = net(agent, objects, static, action)
-            assert net._prepared_weights["members"][0]["rounds"][0]["w_m"].dtype == torch.bfloat16
+            assert net._prepared.weights["members"][0]["rounds"][0]["w_m"].dtype == torch.bfloat16
             with net.prepared():  # an inner block keeps the outer precision
                 assert torch.equal(net(agent, objects, static, action)[1], low[1])
             with pytest.raises(ValueError, match="nested"):

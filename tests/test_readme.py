@@ -1,13 +1,19 @@
-"""The README's API example runs as written."""
+"""The README's API example runs as written, and its recipe command lines are valid configs."""
 
 from __future__ import annotations
 
 import re
+import shlex
 from pathlib import Path
 
 import pytest
+from test_recipe_config import _load
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+COMMANDS = [
+    (match[1], " ".join(match[2].split()))
+    for match in re.finditer(r"python recipes/(cee_us|zero_shot)\.py([^`#\n]*)", README.read_text())
+]
 
 
 def test_readme_api_example_runs(capsys):
@@ -15,6 +21,18 @@ def test_readme_api_example_runs(capsys):
     assert blocks, "the README has no python example"
     exec(compile(blocks[0], str(README), "exec"), {})
     assert "torch.Size([5, 4, 6])" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("recipe,args", COMMANDS, ids=[f"{r} {a}".strip() for r, a in COMMANDS])
+def test_readme_recipe_command_lines_are_valid(recipe, args):
+    # Hydra's flags aside; a --multirun sweep is checked at its first value.
+    overrides = [a.split(",")[0] for a in shlex.split(args) if not a.startswith("-") and a != "job"]
+    _load(recipe, *overrides)
+
+
+def test_readme_lists_the_recipe_commands():
+    assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
+    assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
 
 
 if __name__ == "__main__":

@@ -1,83 +1,244 @@
-"""The recipes' Hydra configs hold the paper's settings (Tables S1-S4, S7)."""
+"""The recipes' Hydra structured configs: paper defaults from the library, checked keys and values."""
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
+import sys
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
 
-from ceeus_torchrl.planners import ICEMPlanner, icem_settings
+from ceeus_torchrl.models import training_preset
+from ceeus_torchrl.tasks import get_task, task_names
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
-PLANNER_DEFAULTS = {
-    name: p.default
-    for name, p in inspect.signature(ICEMPlanner.__init__).parameters.items()
-    if p.default is not inspect.Parameter.empty
-}
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
 
+# isort: split
+import configs  # noqa: E402
 
-def _compose(name: str, overrides: list[str]):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        return compose(config_name=name, overrides=overrides)
-
-
-def _expected_planner(phase: str) -> dict:
-    # The recipes compile the planner by default (a speed setting, not the paper's).
-    return {**PLANNER_DEFAULTS, **icem_settings(phase), "compile": True}
+ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
+                   for name in task_names(env) if name != "free_play"]
+_REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot}
 
 
+def _compose(recipe: str, *overrides: str):
+    """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
+    # One recipe's groups at a time, as in its own process (cee_us's env group
+    # would turn zero_shot's `env=` into a group override).
+    for group in ("env", "model", "model_preset", "task"):
+        ConfigStore.instance().repo.pop(group, None)
+    _REGISTER[recipe]()
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
+        return compose(config_name=recipe, overrides=list(overrides))
+
+
+def _load(recipe: str, *overrides: str):
+    return configs.load(_compose(recipe, *overrides))
+
+
+def _planner(section) -> dict:
+    fields = dataclasses.asdict(section)
+    assert (fields.pop("compile"), fields.pop("matmul_dtype")) == (True, "float32")
+    return fields
+
+
+# ------------------------------------------------------------- paper values
 @pytest.mark.parametrize("env", ["playground", "construction"])
-def test_free_play_planner_is_table_s3(env):
-    cfg = _compose("cee_us", [f"env={env}"])
-    expected = _expected_planner(f"{env}_free_play")
-    for key, value in cfg.planner.items():
-        assert value == expected[key], (env, key)
+def test_free_play_defaults_come_from_the_registry(env):
+    cfg = _load("cee_us", f"env={env}")
+    task = get_task(env, "free_play")
+    assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
+    assert cfg.env.episode_length == task.episode_length(task.num_objects)
+    assert cfg.env.episodes_per_iteration == task.episodes_per_iteration
+    assert cfg.env.iterations == task.iterations
+    preset = training_preset(env, "gnn")
+    assert cfg.model.hidden == preset.hidden
+    assert dataclasses.asdict(cfg.model.train) == preset.trainer_kwargs()
 
 
 @pytest.mark.parametrize(
-    "env,task", [("playground", "push"), ("construction", "stack"),
-                 ("construction", "multitower"), ("construction", "pick_and_place"),
-                 ("construction", "throw"), ("construction", "flip")],
+    "env,steps,episodes,iterations,hidden,lr,wd,init_std",
+    [("playground", 200, 10, 250, 64, 1e-4, 5e-5, 0.8),
+     ("construction", 100, 20, 300, 128, 1e-5, 1e-3, 0.5)],
 )
-def test_zero_shot_planner_is_table_s4(env, task):
-    cfg = _compose("zero_shot", [f"env={env}", f"task={task}", "checkpoint=x"])
-    expected = _expected_planner(task)
-    for key, value in cfg.planner.items():
-        assert value == expected[key], (task, key)
-    assert cfg.task.env == env
-
-
-@pytest.mark.parametrize(
-    "env,steps,episodes,iterations,hidden,lr,wd",
-    [("playground", 200, 10, 250, 64, 1e-4, 5e-5),
-     ("construction", 100, 20, 300, 128, 1e-5, 1e-3)],
-)
-def test_free_play_budget_and_model_are_paper(env, steps, episodes, iterations, hidden, lr, wd):
-    cfg = _compose("cee_us", [f"env={env}"])
+def test_free_play_defaults_are_the_papers(env, steps, episodes, iterations, hidden, lr, wd,
+                                           init_std):
+    cfg = _load("cee_us", f"env={env}")
+    assert (cfg.env.episode_length, cfg.env.episodes_per_iteration) == (steps, episodes)
     assert cfg.env.episode_length * cfg.env.episodes_per_iteration == 2000
-    assert (cfg.env.episode_length, cfg.env.iterations) == (steps, iterations)
-    assert cfg.env.episodes_per_iteration == episodes
+    assert cfg.env.iterations == iterations
     m = cfg.model
     assert (m.hidden, m.num_layers, m.ensemble_size, m.message_passing_rounds) == (hidden, 2, 5, 1)
     assert (m.train.lr, m.train.weight_decay, m.train.batch_size, m.train.epochs) == (lr, wd, 125, 25)
     assert m.train.adam_eps == 1e-4
-    assert cfg.checkpoint_every == 25
+    p = cfg.planner
+    assert (p.planning_horizon, p.num_samples, p.num_elites, p.iterations) == (30, 128, 10, 3)
+    assert (p.noise_beta, p.init_std, p.momentum) == (3.5, init_std, 0.1)
+    assert cfg.checkpoint_every == 25 and p.compile
+
+
+def test_playground_env_holds_one_object_of_each_type():
+    cfg = _load("cee_us", "env=playground")
+    assert cfg.env.env_kwargs() == {"objects": ["cube", "cube_light", "cylinder", "pyramid"]}
+    assert _load("cee_us", "env.num_blocks=6").env.env_kwargs() == {"num_blocks": 6}
 
 
 def test_mlp_baseline_is_table_s7():
-    cfg = _compose("cee_us", ["env=construction", "model=mlp"])
+    cfg = _load("cee_us", "env=construction", "model=mlp")
     assert (cfg.model.hidden, cfg.model.num_layers) == (256, 3)
     assert (cfg.model.train.batch_size, cfg.model.train.epochs) == (256, 50)
-    cfg = _compose("cee_us", ["env=playground", "model=mlp"])
+    assert not hasattr(cfg.model, "message_passing_rounds")
+    cfg = _load("cee_us", "env=playground", "model=mlp")
     assert (cfg.model.hidden, cfg.model.train.batch_size) == (128, 128)
 
 
 def test_smoke_budget_shrinks_every_loop():
-    cfg = _compose("cee_us", ["env=playground", "budget=smoke"])
+    cfg = _load("cee_us", "env=playground", "budget=smoke")
     assert cfg.env.iterations <= 2 and cfg.env.episode_length <= 10
     assert cfg.planner.num_samples <= 16 and cfg.model.train.epochs <= 2
+
+
+@pytest.mark.parametrize("env,name", ZERO_SHOT_TASKS)
+def test_zero_shot_task_options_come_from_the_registry(env, name):
+    cfg = _load("zero_shot", f"env={env}", f"task={name}", "checkpoint=x")
+    task = get_task(env, name)
+    assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
+    assert (cfg.env, cfg.task.env, cfg.task.name) == (env, env, name)
+    assert (cfg.num_objects, cfg.seed) == (task.num_objects, task.eval_seed)
+    assert cfg.task.episode_length is None  # the task's own rule for the object count
+
+
+def test_zero_shot_table_s4_values():
+    throw = _load("zero_shot", "task=throw", "checkpoint=x").planner
+    assert (throw.planning_horizon, throw.noise_beta) == (35, 2.0)
+    push = _load("zero_shot", "task=push", "checkpoint=x")
+    assert (push.env, push.planner.planning_horizon, push.planner.init_std) == ("playground", 40, 0.8)
+    stack = _load("zero_shot", "task=stack", "checkpoint=x").planner
+    assert (stack.use_mean_actions, stack.cost_along_trajectory) == (False, "best")
+
+
+# ------------------------------------------------------- planner.profile
+def _resolved(recipe: str, task, *overrides: str):
+    cfg = _load(recipe, *overrides)
+    return configs.planner_config(cfg.planner, task)
+
+
+def test_original_profile_takes_the_tasks_original_values_unless_set():
+    construction = get_task("construction", "free_play")
+    resolved = _resolved("cee_us", construction, "planner.profile=original")
+    assert (resolved.profile, resolved.init_std) == ("original", 0.8)  # D4
+    assert _resolved("cee_us", construction, "planner.profile=original",
+                     "planner.init_std=0.6").init_std == 0.6
+    assert _resolved("cee_us", construction).init_std == 0.5
+    smoke = _resolved("cee_us", construction, "planner.profile=original", "budget=smoke")
+    assert (smoke.planning_horizon, smoke.num_samples, smoke.init_std) == (5, 16, 0.8)
+    playground = _resolved("cee_us", get_task("playground", "free_play"), "env=playground",
+                           "planner.profile=original")
+    assert playground.fraction_elites_reused == 0.1  # D23
+    pick = get_task("construction", "pick_and_place")
+    assert not _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x",
+                         "planner.profile=original").shift_elites  # D5
+    assert _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x").shift_elites
+
+
+# ------------------------------------------------------------ bad values
+@pytest.mark.parametrize(
+    "overrides,named",
+    [(["+planner.typo=1"], "planner.typo"),
+     (["+planner.init_sdt=0.8"], "planner.init_sdt"),
+     (["+env.typo=1"], "env.typo"),
+     (["+typo=1"], "typo"),
+     (["planner.init_std=0"], "planner.init_std"),
+     (["planner.num_elites=500"], "planner.num_elites"),
+     (["planner.momentum=1.5"], "planner.momentum"),
+     (["planner.matmul_dtype=fp8"], "planner.matmul_dtype"),
+     (["planner.profile=paperr"], "planner.profile"),
+     (["device=tpu"], "device"),
+     (["model.ensemble_size=1"], "model.ensemble_size"),
+     (["model.train.lr=0"], "model.train.lr"),
+     (["env.iterations=0"], "env.iterations"),
+     (["resume=maybe"], "resume"),
+     (["logger=csvv"], "logger")],
+)
+def test_free_play_bad_values_exit_naming_the_key(overrides, named):
+    with pytest.raises(SystemExit) as exit_:
+        _load("cee_us", "env=playground", *overrides)
+    message = str(exit_.value.code)
+    assert message.startswith("config error: ") and "\n" not in message
+    assert f" {named}" in message, message
+
+
+@pytest.mark.parametrize(
+    "overrides,named",
+    [(["planner.init_std=abc"], "planner.init_std"),
+     (["planner.typo=1"], "planner.typo"),
+     (["env.num_blocks=6"], "env.num_blocks"),  # a CONSTRUCTION key in PLAYGROUND
+     (["seed=abc"], "seed"),
+     (["model.train.lr=fast"], "model.train.lr")],
+)
+def test_free_play_wrong_types_and_keys_fail_to_compose(overrides, named):
+    with pytest.raises(Exception) as error:  # noqa: B017 - Hydra's composition error
+        _compose("cee_us", "env=playground", *overrides)
+    assert named in f"{error.value} {error.value.__cause__}"
+
+
+@pytest.mark.parametrize(
+    "overrides,named",
+    [(["task=push"], "checkpoint="),
+     (["env=construction", "task=push", "checkpoint=x"], "env"),
+     (["task=stack", "task.success_form=original", "checkpoint=x"], "task.success_form"),
+     (["task=throw", "task.reward_form=new", "checkpoint=x"], "task.reward_form"),
+     (["task=stack", "num_objects=9", "checkpoint=x"], "num_objects"),
+     (["task=stack", "task.episode_length=0", "checkpoint=x"], "task.episode_length"),
+     (["task=stack", "+task.typo=1", "checkpoint=x"], "task.typo")],
+)
+def test_zero_shot_bad_values_exit_naming_the_key(overrides, named):
+    with pytest.raises(SystemExit) as exit_:
+        _load("zero_shot", *overrides)
+    assert named in str(exit_.value.code)
+
+
+@pytest.mark.parametrize(
+    "override",
+    ["planner.init_std=0.8", "env.num_blocks=6", "model.train.lr=1e-4", "device=cuda", "seed=3",
+     "num_threads=2", "env.iterations=5", "resume=true", "resume=false", "video=true",
+     "model.train.normalizer_mode=running", "intrinsic_reward.space=normalized"],
+)
+def test_free_play_accepts_the_readme_overrides(override):
+    key, value = override.split("=")
+    cfg = _load("cee_us", override)
+    got = cfg
+    for part in key.split("."):
+        got = getattr(got, part)
+    assert str(got).lower() == str(float(value) if "e-" in value else value).lower()
+
+
+def test_zero_shot_accepts_the_readme_options():
+    cfg = _load("zero_shot", "env=playground", "task=push", "checkpoint=runs/x", "num_objects=6",
+                "task.episode_length=20", "episodes=3", "task.reward_form=original",
+                "task.success_form=original", "video=true")
+    assert (cfg.num_objects, cfg.task.episode_length, cfg.episodes, cfg.video) == (6, 20, 3, True)
+    assert get_task("playground", "push").episode_length(6) == 700
+
+
+# ------------------------------------------------------------------ resume
+def test_resumed_config_keeps_the_runs_settings():
+    saved = dataclasses.asdict(_load("cee_us", "env=playground", "budget=smoke", "seed=4"))
+    # The command line names only output_dir (and a resumable key): the run's own settings return.
+    raw = utils.resumed_config(_compose("cee_us", "output_dir=x", "device=cpu"), saved,
+                               ["output_dir=x", "device=cpu"])
+    resumed = dataclasses.asdict(configs.load(raw))
+    assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
+    for key in saved.keys() - set(utils.RESUMABLE_KEYS):
+        assert resumed[key] == saved[key], key
+    assert isinstance(configs.load(raw).env, configs.PlaygroundSection)
+    with pytest.raises(utils.ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
+        utils.resumed_config(_compose("cee_us", "seed=3", "planner.num_samples=8"), saved,
+                             ["seed=3", "planner.num_samples=8"])
 
 
 if __name__ == "__main__":

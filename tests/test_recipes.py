@@ -169,18 +169,20 @@ def test_killed_run_resumes_exactly(tmp_path: Path):
 
 
 def test_bad_config_values_fail_at_start_up(tmp_path: Path):
+    """Unknown keys, wrong types and out-of-range values stop the recipe, naming the key."""
     cases = {
-        "planner.num_elites=500": "planner.num_elites",
-        "planner.momentum=1.5": "planner.momentum",
-        "device=tpu": "device",
+        "+planner.typo=1": "planner.typo",  # Hydra's +key= adds keys even to typed nodes
+        "planner.init_std=abc": "planner.init_std",  # refused by OmegaConf
+        "planner.horizon=10": "planner.horizon",  # misspelled key, refused by Hydra
+        "planner.num_elites=500": "planner.num_elites",  # ICEMConfig.__post_init__
         "model.ensemble_size=1": "model.ensemble_size",
-        "planner.horizon=10": "horizon",  # misspelled key
     }
     for override, named in cases.items():
         proc = run_recipe("cee_us.py", "env=playground", "budget=smoke",
                           f"output_dir={tmp_path / 'bad'}", override, check=False)
         assert proc.returncode != 0, override
         assert named in proc.stderr, (override, proc.stderr[-2000:])
+    assert not (tmp_path / "bad" / "config.yaml").exists()
 
 
 def test_unknown_env_group_option_is_refused(tmp_path: Path):
@@ -191,7 +193,7 @@ def test_unknown_env_group_option_is_refused(tmp_path: Path):
 def test_zero_shot_without_checkpoint_names_it(tmp_path: Path):
     proc = run_recipe("zero_shot.py", "env=playground", "task=push",
                       f"output_dir={tmp_path}", check=False)
-    assert proc.returncode != 0 and "checkpoint=RUN_DIR" in proc.stderr
+    assert proc.returncode != 0 and "checkpoint=" in proc.stderr
 
 
 def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
@@ -199,7 +201,7 @@ def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
     bad.write_bytes(b"not a checkpoint")
     proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
                       f"output_dir={tmp_path / 'zs'}", check=False)
-    assert proc.returncode != 0 and "cannot be loaded" in proc.stderr
+    assert proc.returncode != 0 and "cannot be read (corrupt" in proc.stderr
 
     run = tmp_path / "run"
     (run / "resume" / "buffer").mkdir(parents=True)

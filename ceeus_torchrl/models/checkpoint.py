@@ -126,7 +126,9 @@ def load_world_model(
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise ValueError(f"{path}: cannot be read (corrupt or not a checkpoint): {err}") from err
+        raise ValueError(
+            f"{path}: cannot be read (corrupt or not a checkpoint; {type(err).__name__})"
+        ) from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a ceeus_torchrl world-model checkpoint")
     config = payload["config"]

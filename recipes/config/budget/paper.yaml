@@ -1,2 +1,2 @@
 # @package _global_
-# The paper's budget: the env and model groups already hold it.
+# The paper's budget: the generated env and model options already hold it.

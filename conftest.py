@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    """Small CPU tests run fastest and most repeatably on one thread."""
+    """Small CPU tests (and the docstring examples) run fastest and most repeatably on one thread."""
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

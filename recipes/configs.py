@@ -1,0 +1,414 @@
+"""The recipes' Hydra configs: dataclasses checked by Hydra, defaults from the library.
+
+Each recipe's config is a dataclass (:class:`FreePlayConfig`,
+:class:`ZeroShotConfig`) stored in Hydra's ``ConfigStore``, so Hydra and
+OmegaConf reject unknown keys and values of the wrong type themselves.
+:func:`load`, at start-up, turns the composed config into the dataclasses,
+whose ``__post_init__`` checks the ranges, and refuses the keys that
+Hydra's ``+key=`` forces into a typed node. The group options that
+the library fully determines are generated here from its registries, not
+written as YAML: ``env`` (free play: the env's ``free_play`` task),
+``model`` and ``model_preset`` (the architecture defaults and
+``training_preset``), ``task`` (zero shot: one option per task). The YAML
+files in ``config/`` hold only what differs from these defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+
+from ceeus_torchrl.envs.playground import default_objects
+from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble, training_preset
+from ceeus_torchrl.planners import ICEMConfig
+from ceeus_torchrl.tasks import Task, get_task, task_names
+
+
+def _require(section: object, ok: bool, name: str, expected: str) -> None:
+    """Raise ``ValueError`` naming the field, in :class:`ICEMConfig`'s format."""
+    if not ok:
+        value = getattr(section, name)
+        raise ValueError(f"{type(section).__name__}.{name} must be {expected}, got {value!r}")
+
+
+def _at_least(section: object, minimum: int, *names: str) -> None:
+    for name in names:
+        _require(section, getattr(section, name) >= minimum, name, f">= {minimum}")
+
+
+def _one_of(section: object, name: str, choices: tuple[Any, ...]) -> None:
+    _require(section, getattr(section, name) in choices, name,
+             "one of " + ", ".join(repr(c) for c in choices))
+
+
+# ------------------------------------------------------------------ sections
+@dataclass(frozen=True)
+class PlannerSection(ICEMConfig):
+    """:class:`ICEMConfig` plus the two device options of :class:`ICEMPlanner`."""
+
+    compile: bool = True
+    """torch.compile the imagined step (CPU: ~2x faster after a 20-30 s compile)."""
+    matmul_dtype: str = "float32"
+    """``bfloat16``: the world model's hidden GEMMs in bf16 while planning (not the paper's)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self, "matmul_dtype", ("float32", "bfloat16"))
+
+    def icem(self) -> ICEMConfig:
+        """The :class:`ICEMConfig` fields alone."""
+        return ICEMConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ICEMConfig)})
+
+
+def planner_config(section: PlannerSection, task: Task) -> ICEMConfig:
+    """The planner settings for ``task``, after ``planner.profile``.
+
+    The config holds the task's paper values (Tables S3/S4). With
+    ``profile=original`` the task's original-code values replace them
+    (``docs/deviations.md`` D4, D5, D23), except for fields set to anything
+    but the paper value (on the command line or by ``budget=smoke``): those
+    keep the value set.
+    """
+    config = section.icem()
+    if config.profile == "original":
+        paper, original = task.planner_config("paper"), task.planner_config("original")
+        config = config.replace(**{
+            f.name: getattr(original, f.name) for f in dataclasses.fields(ICEMConfig)
+            if getattr(config, f.name) == getattr(paper, f.name)
+        })
+    return config
+
+
+@dataclass
+class EnvSection:
+    """The free-play env and loop sizes (Table S1); the options come from the registry."""
+
+    name: str = MISSING
+    episode_length: int = MISSING
+    episodes_per_iteration: int = MISSING
+    iterations: int = MISSING
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "episode_length", "episodes_per_iteration", "iterations")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env constructor's object arguments."""
+        raise NotImplementedError
+
+
+@dataclass
+class PlaygroundSection(EnvSection):
+    objects: list[str] = MISSING
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"objects": list(self.objects)}
+
+
+@dataclass
+class ConstructionSection(EnvSection):
+    num_blocks: int = MISSING
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"num_blocks": self.num_blocks}
+
+
+ENV_SECTIONS: dict[str, type[EnvSection]] = {
+    "playground": PlaygroundSection, "construction": ConstructionSection,
+}
+
+
+@dataclass
+class TrainSection:
+    """:class:`~ceeus_torchrl.models.EnsembleTrainer` settings (``training_preset``)."""
+
+    lr: float = MISSING
+    weight_decay: float = MISSING
+    batch_size: int = MISSING
+    epochs: int = MISSING
+    normalizer_mode: str = MISSING  # running | full_buffer
+    adam_eps: float = MISSING
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "batch_size", "epochs")
+        _require(self, self.lr > 0, "lr", "> 0")
+        _require(self, self.weight_decay >= 0, "weight_decay", ">= 0")
+        _require(self, self.adam_eps > 0, "adam_eps", "> 0")
+        _one_of(self, "normalizer_mode", ("running", "full_buffer"))
+
+
+@dataclass
+class ModelSection:
+    """The world-model ensemble (Tables S2, S7)."""
+
+    name: str = MISSING
+    hidden: int = MISSING
+    num_layers: int = MISSING
+    ensemble_size: int = MISSING
+    init: str = MISSING  # truncated_normal | original_untruncated
+    train: TrainSection = MISSING
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "hidden", "num_layers")
+        # Disagreement needs at least two members.
+        _at_least(self, 2, "ensemble_size")
+
+
+@dataclass
+class GNNSection(ModelSection):
+    message_passing_rounds: int = MISSING
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self, "name", ("gnn",))
+        _at_least(self, 1, "message_passing_rounds")
+
+
+@dataclass
+class MLPSection(ModelSection):
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self, "name", ("mlp",))
+
+
+MODELS: dict[str, tuple[type[ModelSection], type]] = {
+    "gnn": (GNNSection, GNNEnsemble), "mlp": (MLPSection, MLPEnsemble),
+}
+
+
+@dataclass
+class IntrinsicRewardSection:
+    disagreement: str = "std"  # std (the original) | var
+    space: str = "raw"  # raw (the original) | normalized
+
+    def __post_init__(self) -> None:
+        _one_of(self, "disagreement", ("std", "var"))
+        _one_of(self, "space", ("raw", "normalized"))
+
+
+@dataclass
+class WandbSection:
+    project: str = "ceeus_torchrl"
+    mode: str = "online"
+
+    def __post_init__(self) -> None:
+        _one_of(self, "mode", ("online", "offline", "disabled"))
+
+
+@dataclass
+class RecipeConfig:
+    """What both recipes share."""
+
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    num_threads: int | None = None  # torch CPU threads; None keeps torch's default
+    video: bool = False
+    video_steps: int = 100
+    planner: PlannerSection = field(default_factory=PlannerSection)
+    output_dir: str = MISSING
+
+    def __post_init__(self) -> None:
+        _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
+                 "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
+        _at_least(self, 0, "seed")
+        _at_least(self, 1, "video_steps")
+        if self.num_threads is not None:
+            _at_least(self, 1, "num_threads")
+
+
+@dataclass
+class FreePlayConfig(RecipeConfig):
+    """``cee_us.py``: env and model come from their groups."""
+
+    env: Any = MISSING
+    model: Any = MISSING
+    policy: str = "icem"  # icem (CEE-US) | random (a baseline for the interaction metrics)
+    # auto: continue the run in output_dir if it holds one; true: require one; false: refuse one
+    resume: bool | str = "auto"
+    logger: str = "csv"  # csv | tensorboard | wandb
+    wandb: WandbSection = field(default_factory=WandbSection)
+    checkpoint_every: int = 25  # iterations (one is always written at the end)
+    plot_every: int = 25  # iterations (one plot is always made at the end)
+    # PLAYGROUND wall metric: position | original (also tests velocities, docs/deviations.md D18)
+    wall_check: str = "position"
+    heldout_episodes: int = 50  # held-out model-test episodes, collected once (the original: 50)
+    heldout_seed: int = 10  # env seed of the held-out set (the original's)
+    intrinsic_reward: IntrinsicRewardSection = field(default_factory=IntrinsicRewardSection)
+    output_dir: str = "runs/cee_us/${env.name}_${model.name}_${now:%Y%m%d-%H%M%S}"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self, "policy", ("icem", "random"))
+        _one_of(self, "resume", ("auto", True, False))
+        _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
+        _one_of(self, "wall_check", ("position", "original"))
+        _at_least(self, 1, "checkpoint_every", "plot_every")
+        _at_least(self, 0, "heldout_episodes", "heldout_seed")
+
+
+@dataclass
+class TaskSection:
+    """A zero-shot task; the ``task`` options come from the registry."""
+
+    name: str = MISSING
+    env: str = MISSING
+    episode_length: int | None = None  # None: the task's own (push: 700 above five objects)
+    reward_form: str = "paper"  # paper | original (the original code's cost form)
+    # paper | original (push: the original's box check behind the published rates)
+    success_form: str = "paper"
+
+    def __post_init__(self) -> None:
+        task = get_task(self.env, self.name)
+        _one_of(self, "reward_form", task.reward_forms)
+        _one_of(self, "success_form", task.success_forms)
+        if self.episode_length is not None:
+            _at_least(self, 1, "episode_length")
+
+
+@dataclass
+class ZeroShotConfig(RecipeConfig):
+    """``zero_shot.py``: the task group sets the task, its planner, object count and seed."""
+
+    checkpoint: str = MISSING  # a free-play run directory or a checkpoint file
+    env: str = "${task.env}"  # must be the task's env
+    task: TaskSection = MISSING
+    num_objects: int = MISSING  # blocks in CONSTRUCTION, objects in PLAYGROUND
+    episodes: int = 100
+    video_steps: int = 200
+    output_dir: str = "runs/zero_shot/${task.name}_${now:%Y%m%d-%H%M%S}"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(self, self.env == self.task.env, "env",
+                 f"{self.task.env!r}, the env of task={self.task.name}")
+        _require(self, 1 <= self.num_objects <= 8, "num_objects", "in 1..8")
+        _at_least(self, 1, "episodes")
+
+
+# ----------------------------------------------------------- ConfigStore
+def schema(config: type[RecipeConfig], **sections: type) -> DictConfig:
+    """The typed node of ``config`` (``sections``: the types of its ``Any`` fields).
+
+    The planner node is made writable: :class:`ICEMConfig` is frozen, which
+    would make it read-only and refuse every override. Types and unknown keys
+    are still checked.
+    """
+    node = OmegaConf.structured(config)
+    for key, section in sections.items():
+        node[key] = OmegaConf.structured(section)
+    OmegaConf.set_readonly(node.planner, False)
+    return node
+
+
+def free_play_node(saved: Mapping[str, Any]) -> DictConfig:
+    """A saved free-play config (a resumed run's) as a typed node again."""
+    node = schema(FreePlayConfig, env=ENV_SECTIONS[saved["env"]["name"]],
+                  model=MODELS[saved["model"]["name"]][0])
+    return OmegaConf.merge(node, saved)
+
+
+def _node(section: type, **values: Any) -> DictConfig:
+    """A typed node of ``section`` holding ``values`` (checked at :func:`load`, not here)."""
+    return OmegaConf.merge(OmegaConf.structured(section), values)
+
+
+def _defaults(cls: type) -> dict[str, Any]:
+    """The constructor defaults of a library class (its paper architecture)."""
+    return {name: p.default for name, p in inspect.signature(cls).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def register_free_play() -> None:
+    """Store ``cee_us.py``'s schema and its ``env``, ``model`` and ``model_preset`` options."""
+    cs = ConfigStore.instance()
+    cs.store(name="cee_us_schema", node=schema(FreePlayConfig))
+    for env, section in ENV_SECTIONS.items():
+        task = get_task(env, "free_play")
+        n = task.num_objects
+        objects = {"objects": default_objects(n)} if env == "playground" else {"num_blocks": n}
+        cs.store(group="env", name=env, package="_global_", node={
+            "env": _node(section, name=env, episode_length=task.episode_length(n),
+                         episodes_per_iteration=task.episodes_per_iteration,
+                         iterations=task.iterations, **objects),
+            "planner": dataclasses.asdict(task.planner_config()),
+        })
+    for kind, (section, model_class) in MODELS.items():
+        defaults = _defaults(model_class)
+        names = {f.name for f in dataclasses.fields(section)} - {"name", "hidden", "train"}
+        cs.store(group="model", name=kind,
+                 node=_node(section, name=kind, **{k: defaults[k] for k in names}))
+        for env in ENV_SECTIONS:
+            preset = training_preset(env, kind)
+            cs.store(group="model_preset", name=f"{env}_{kind}", package="model",
+                     node={"hidden": preset.hidden, "train": preset.trainer_kwargs()})
+
+
+def register_zero_shot() -> None:
+    """Store ``zero_shot.py``'s schema and one ``task`` option per registered task."""
+    cs = ConfigStore.instance()
+    cs.store(name="zero_shot_schema", node=schema(ZeroShotConfig))
+    for env in ENV_SECTIONS:
+        for name in task_names(env):
+            if name == "free_play":
+                continue
+            task = get_task(env, name)
+            cs.store(group="task", name=name, package="_global_", node={
+                "task": _node(TaskSection, name=name, env=env),
+                "planner": dataclasses.asdict(task.planner_config()),
+                "num_objects": task.num_objects,
+                "seed": task.eval_seed,  # the paper's evaluation seed of the task
+            })
+
+
+# -------------------------------------------------------------- start-up
+def load(cfg: DictConfig) -> Any:
+    """The composed config as dataclasses, every key and range checked.
+
+    Exits with one line naming the key when a key is unknown (Hydra's
+    ``+key=`` adds keys even to typed nodes), a value out of range or missing.
+    """
+    for path, node in _sections(cfg):
+        known = {f.name for f in dataclasses.fields(OmegaConf.get_type(node))}
+        for key in node:
+            if key not in known:
+                raise SystemExit(f"config error: {path}{key} is not a key of the config "
+                                 "(--cfg job lists them)")
+    try:
+        return OmegaConf.to_object(cfg)
+    except (ValueError, OmegaConfBaseException) as err:
+        raise SystemExit(f"config error: {_describe(cfg, err)}") from None
+
+
+def _sections(node: DictConfig, path: str = "") -> list[tuple[str, DictConfig]]:
+    """Every dataclass node under ``node`` with its key path, parents first."""
+    out = [(path, node)]
+    for key in node:
+        child = None if OmegaConf.is_missing(node, key) else node[key]
+        if isinstance(child, DictConfig) and dataclasses.is_dataclass(OmegaConf.get_type(child)):
+            out += _sections(child, f"{path}{key}.")
+    return out
+
+
+def _describe(cfg: DictConfig, err: Exception) -> str:
+    """``key: message``, the key found in the innermost section that rejects its values."""
+    message = str(err).splitlines()[0]
+    if isinstance(err, MissingMandatoryValue):
+        return f"{err.full_key} has no value: give {err.full_key}=... on the command line"
+    if isinstance(err, OmegaConfBaseException) and getattr(err, "full_key", None):
+        return f"{err.full_key}: {message}"
+    for path, node in reversed(_sections(cfg)):  # children before their parents
+        try:
+            OmegaConf.to_object(node)
+        except ValueError:
+            # The field is the first of the section's keys that the message names.
+            named = [w for w in re.findall(r"\w+", message) if w in node]
+            key = path + named[0] if named else path.rstrip(".")
+            return f"{key}: {message}" if key else message
+    return message
