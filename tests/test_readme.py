@@ -23,6 +23,24 @@ def test_readme_api_example_runs(capsys):
     assert "torch.Size([5, 4, 6])" in capsys.readouterr().out
 
 
+def test_readme_add_your_own_task_example_runs(capsys):
+    """The "Add your own task" example registers a task that an env and TaskReward use."""
+    from ceeus_torchrl.tasks import get_task, unregister_task
+
+    text = README.read_text()
+    section = text[text.index("## Add your own task"):]
+    block = re.search(r"```python\n(.*?)```", section, flags=re.S)[1]
+    namespace: dict = {}
+    try:
+        exec(compile(block, str(README), "exec"), namespace)
+        assert "torch.Size([3, 1]) 300" in capsys.readouterr().out
+        task = get_task("playground", "spread")
+        assert task.planner_config().planning_horizon == 40
+        assert namespace["reward"].task is task
+    finally:
+        unregister_task("playground", "spread")
+
+
 @pytest.mark.parametrize("recipe,args", COMMANDS, ids=[f"{r} {a}".strip() for r, a in COMMANDS])
 def test_readme_recipe_command_lines_are_valid(recipe, args):
     # Hydra's flags aside; a --multirun sweep is checked at its first value.
