@@ -202,7 +202,7 @@ def test_colored_noise_per_step_scale():
         abs(float(colored_noise(0.0, (20000, 30), generator=g).std(0).mean()) - 1.0)
         < 0.03
     )
-    # Original normalisation: ~1.2 at beta 3.5, H 30 (method.md 7.2).
+    # Original normalisation: ~1.2 at beta 3.5, H 30 (docs/method.md, "Colored noise").
     std = float(colored_noise(3.5, (20000, 30), generator=g).std(0).mean())
     assert 1.15 < std < 1.25
     # Unit normalisation: per-step std 1 for every beta and length.
