@@ -55,7 +55,7 @@ def main(raw: DictConfig) -> None:
         resume_state = utils.read_resume_state(resume)
         raw = utils.resumed_config(raw, resume_state["config"], HydraConfig.get().overrides.task)
     elif raw.resume is True:
-        raise FileNotFoundError(f"resume=true but {run_dir} holds no checkpoint to resume from")
+        raise utils.ConfigError(f"resume=true but {run_dir} holds no checkpoint to resume from")
     cfg: configs.FreePlayConfig = configs.load(raw)  # exits naming the key of a bad value
     if cfg.video:
         utils.require_rendering("video=true")

@@ -35,8 +35,12 @@ if TYPE_CHECKING:
     from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
 
-class ConfigError(ValueError):
-    """A setting this run cannot use (a resume conflict, no CUDA, no rendering)."""
+class ConfigError(SystemExit):
+    """A run that cannot start (a resume conflict, no CUDA, no rendering, a bad checkpoint).
+
+    A ``SystemExit``: the recipe stops with this one line and exit status 1,
+    without a traceback.
+    """
 
 
 def hparams(cfg: configs.RecipeConfig) -> dict[str, object]:
@@ -419,9 +423,10 @@ def read_resume_state(folder: Path) -> dict:
     try:
         state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise RuntimeError(f"the resume checkpoint {folder / 'state.pt'} is corrupt: {err}") from err
+        raise ConfigError(f"the resume checkpoint {folder / 'state.pt'} is corrupt "
+                          f"({type(err).__name__})") from err
     if not isinstance(state, dict) or state.get("format") != "ceeus_torchrl/free_play_resume/1":
-        raise RuntimeError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
+        raise ConfigError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
     return state
 
 

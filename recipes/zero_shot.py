@@ -46,7 +46,9 @@ def checkpoint_file(path: str) -> Path:
     if path.is_dir():
         path = path / "checkpoints" / "model_latest.pt"
     if not path.is_file():
-        raise SystemExit(f"checkpoint error: {path} does not exist (give a run directory or a .pt file)")
+        raise utils.ConfigError(
+            f"checkpoint={path} does not exist (give a run directory or a .pt file)"
+        )
     return path
 
 
@@ -67,7 +69,7 @@ def main(raw: DictConfig) -> None:
         model = load_world_model(path, map_location=device, env=cfg.env,
                                  num_objects=cfg.num_objects)
     except ValueError as err:
-        raise SystemExit(f"checkpoint error: {err}") from None
+        raise utils.ConfigError(f"checkpoint error: {err}") from None
     extra = model.checkpoint_extra
     model.eval()
 

@@ -202,6 +202,7 @@ def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
     proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
                       f"output_dir={tmp_path / 'zs'}", check=False)
     assert proc.returncode != 0 and "cannot be read (corrupt" in proc.stderr
+    assert "Traceback" not in proc.stderr  # one clear line, no stack trace
 
     run = tmp_path / "run"
     (run / "resume" / "buffer").mkdir(parents=True)
@@ -209,10 +210,7 @@ def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
     proc = run_recipe("cee_us.py", "env=playground", "budget=smoke", f"output_dir={run}",
                       check=False)
     assert proc.returncode != 0 and "corrupt" in proc.stderr
-
-
-if __name__ == "__main__":
-    pytest.main([__file__])
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.slow
@@ -225,3 +223,7 @@ def test_free_play_with_compiled_bfloat16_planner(tmp_path: Path):
     bad = run_recipe("cee_us.py", "env=playground", "budget=smoke", "planner.matmul_dtype=fp8",
                      f"output_dir={tmp_path / 'bad'}", check=False)
     assert bad.returncode != 0 and "planner.matmul_dtype" in bad.stderr + bad.stdout
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])
