@@ -22,7 +22,7 @@ E = 5
 
 
 class AgentToOrigin(nn.Module):
-    """Test-only reward following the contract: -||agent xy||, member mean, [*B, 1]."""
+    """Test-only reward following the key conventions: -||agent xy||, member mean, [*B, 1]."""
 
     def __init__(self, per_member: bool = False) -> None:
         super().__init__()

@@ -591,8 +591,18 @@ def test_compile_options_reach_torch_compile(monkeypatch):
     td = start_td()
     torch.testing.assert_close(planner(td.clone())["action"], eager(td.clone())["action"])
     assert len(calls) == 2 * 4  # iterations x horizon steps
-    # The env.rollout path has no step to compile.
-    assert not ICEMPlanner(PointMassModelEnv(), **tiny, compile=True).compiled
+    # The env.rollout path has no step to compile: asking for it is an error, not a no-op.
+    assert not ICEMPlanner(PointMassModelEnv(), **tiny).compiled
+    with pytest.raises(ValueError, match="compile needs an env that implements ImaginationEnv"):
+        ICEMPlanner(PointMassModelEnv(), **tiny, compile=True)
+
+
+def test_config_must_be_an_icem_config():
+    """A positional horizon or a dict as config gives a TypeError that says what to pass."""
+    for bad in (40, {"init_std": 0.3}):
+        with pytest.raises(TypeError, match="config must be an ICEMConfig"):
+            ICEMPlanner(FastPointMassEnv(), bad)
+
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch):

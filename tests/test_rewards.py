@@ -90,7 +90,7 @@ def test_disagreement_normalized_space_and_options():
 
 
 def test_disagreement_fast_path_signature():
-    """The inner module takes the in_keys tensors positionally (CONTRACT)."""
+    """The inner module takes the in_keys tensors positionally (the fast path calls it so)."""
     reward = EnsembleDisagreementReward()
     assert reward.in_keys == [AGENT_OBS, OBJECTS_OBS] and reward.out_keys == ["reward"]
     agent, objects = torch.randn(7, 2, 5, 10), torch.randn(7, 2, 5, 4, 12)

@@ -19,7 +19,6 @@ from tensordict import TensorDict
 
 from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
 from ceeus_torchrl.envs.fetch_assets import TABLE_HEIGHT
-from ceeus_torchrl.envs.playground import default_objects
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS, SUCCESS
 from ceeus_torchrl.planners.config import ICEMConfig
 from ceeus_torchrl.rewards import TaskReward
@@ -221,7 +220,8 @@ def test_episode_length_is_the_env_default():
     """Envs take the task's episode_length(n): push 500, 700 above five objects."""
     for n, steps in ((1, 500), (4, 500), (5, 500), (6, 700), (8, 700)):
         assert get_task("playground", "push").episode_length(n) == steps
-        env = PlaygroundEnv(objects=default_objects(n), task="push", seed=0)
+        push = get_task("playground", "push")
+        env = PlaygroundEnv(objects=push.object_types(n), task=push, seed=0)
         assert env.max_episode_steps == steps
     assert PlaygroundEnv(task="free_play").max_episode_steps == 200
     lengths = {"free_play": 100, "stack": 600, "multitower": 600,
@@ -250,19 +250,21 @@ def test_custom_episode_length_rule_truncates_the_env(scratch_registry):
     assert td.shape == (4,) and bool(td["next", "truncated"][-1])
 
 
-def test_default_objects_and_num_objects():
-    """The paper's object counts per task, and default_objects gives the push6 mix."""
+def test_object_types_and_num_objects():
+    """The paper's object counts per task; push's object_types(6) is the push6 mix."""
     counts = {("playground", "free_play"): 4, ("playground", "push"): 4,
               ("construction", "free_play"): 4, ("construction", "stack"): 2,
               ("construction", "multitower"): 4, ("construction", "pick_and_place"): 5,
               ("construction", "throw"): 4, ("construction", "flip"): 4}  # fmt: skip
     for (env, name), n in counts.items():
         assert get_task(env, name).num_objects == n, name
-    assert default_objects(4) == ["cube", "cube_light", "cylinder", "pyramid"]
-    assert default_objects(6) == [
+    push, free_play = get_task("playground", "push"), get_task("playground", "free_play")
+    assert free_play.object_types(4) == ["cube", "cube_light", "cylinder", "pyramid"]
+    assert push.object_types(6) == [
         "cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"
     ]  # fmt: skip
-    env = PlaygroundEnv(objects=default_objects(get_task("playground", "push").num_objects))
+    assert free_play.object_types(6) != push.object_types(6)  # the mix is push's own
+    env = PlaygroundEnv(objects=push.object_types(push.num_objects))
     assert env.num_objects == 4
 
 
@@ -905,3 +907,29 @@ def test_user_task_end_to_end_in_playground(scratch_registry):
     assert out["reward"].item() == pytest.approx(want.item(), abs=1e-6)
     module = TaskReward.from_env(env, members=False)
     torch.testing.assert_close(module(out.clone())["reward"], out["reward"])
+
+
+def test_construction_success_form_and_success_at_reset(scratch_registry):
+    """ConstructionEnv passes success_form to the task, and reports success at reset too."""
+
+    @register_task
+    class Near(Task):
+        name, env = "near_test", "construction"
+        num_objects, episode_steps, goal_dim = 2, 5, 3
+        success_forms = ("paper", "lenient")
+
+        def sample_goal(self, env, rng):
+            return np.zeros((env.num_objects, 3))
+
+        def success(self, agent, objects, goal, *, form="paper"):
+            value = 1.0 if form == "lenient" else 0.25
+            return objects.new_full(objects.shape[:-2], value)
+
+    assert float(_construction("near_test", 2).reset()[SUCCESS]) == 0.25
+    lenient = _construction("near_test", 2, success_form="lenient")
+    assert float(lenient.reset()[SUCCESS]) == 1.0
+    assert float(lenient.rollout(2)["next", SUCCESS][-1]) == 1.0
+    with pytest.raises(ValueError, match="success_form"):
+        _construction("near_test", 2, success_form="strict")
+    # A sustained-success task has not held anything at reset.
+    assert float(_construction("stack", 2).reset()[SUCCESS]) == 0.0

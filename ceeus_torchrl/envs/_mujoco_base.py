@@ -43,8 +43,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     ``action_dim``, build ``self.model`` / ``self.data`` before calling
     :meth:`_make_specs`, implement :meth:`_reset_simulation` (which calls
     :meth:`_sample_goal` once the objects are placed), :meth:`_simulate` and
-    :meth:`_observation`, and call :meth:`sync_task_state` at the end of their
-    set-up.
+    :meth:`_observation`.
 
     Args:
         num_objects: number of objects (nodes of the object graph).
@@ -136,11 +135,10 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     def _task_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         obs = self._observation()
         goal = obs.get("goal")
-        return (
-            torch.as_tensor(obs["agent"], dtype=torch.float32),
-            torch.as_tensor(obs["objects"], dtype=torch.float32),
-            None if goal is None else torch.as_tensor(goal, dtype=torch.float32),
-        )
+        def tensor(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+        return tensor(obs["agent"]), tensor(obs["objects"]), None if goal is None else tensor(goal)
 
     def sync_task_state(self) -> None:
         """Recompute the task's bookkeeping from the current simulator state.
@@ -229,9 +227,15 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         self._reset_simulation()
         self.sync_task_state()
         self._elapsed_steps = 0
-        td, _ = self._observation_td()
+        td, tensors = self._observation_td()
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
-        td.set(SUCCESS, torch.zeros(1, device=self.device))
+        success = torch.zeros(1, device=self.device)
+        if self.goal_dim and not self.task_def.sustained_success:
+            # The initial state may already be (partly) solved.
+            success = self.task_def.success(
+                tensors["agent"], tensors["objects"], tensors["goal"], form=self.success_form
+            ).reshape(1)
+        td.set(SUCCESS, success)
         td.set("done", false.clone())
         td.set("terminated", false.clone())
         td.set("truncated", false.clone())

@@ -113,6 +113,8 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         max_episode_steps: episode length; ``None`` takes the task's default.
         reward_form: ``"paper"`` (Eqs. S3-S8) or ``"original"`` (the original
             planning costs, negated; only Throwing differs, docs/deviations.md D16).
+        success_form: one of the task's ``success_forms`` (the built-in
+            CONSTRUCTION tasks have only ``"paper"``).
         stable_steps: stacking success needs all blocks in place on more than
             this many consecutive steps (the original's ``stable_T`` = 5).
         disable_base_contacts: remove the meaningless robot-base/table contacts.
@@ -154,6 +156,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         seed: int | None = None,
         max_episode_steps: int | None = None,
         reward_form: str = "paper",
+        success_form: str = "paper",
         stable_steps: int = 5,
         disable_base_contacts: bool = True,
         backend: str = "fetch",
@@ -185,6 +188,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             seed=seed,
             device=device,
             reward_form=reward_form,
+            success_form=success_form,
             stable_steps=stable_steps,
         )
         self.backend = backend

@@ -9,7 +9,7 @@ once, in :meth:`ObjectCentricModelEnv.imagine`.
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from contextlib import ExitStack, contextmanager
 
 import torch
@@ -20,13 +20,12 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import WorldModelWrapper
 
 from ceeus_torchrl.keys import ACTION, REWARD_PER_MEMBER
+from ceeus_torchrl.planners.icem import State, StepFn
 
 __all__ = ["REWARD_PER_MEMBER", "ObjectCentricModelEnv"]
 
 _STATE_ROOTS = ("agent", "objects")
 
-State = dict[NestedKey, torch.Tensor]
-StepFn = Callable[[State, torch.Tensor], tuple[State, torch.Tensor]]
 
 
 def _unbatch(spec, batch_dims: int):
@@ -52,12 +51,13 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
     the per-member values under ``"reward_per_member"``.
 
     Besides the TensorDict path, :meth:`expand_state` and :meth:`imagine` are
-    the tensor fast path of the team contract: a loop over the horizon that
+    the tensor fast path (:class:`ceeus_torchrl.planners.ImaginationEnv`):
+    :meth:`imagine_step` is one imagined step, :meth:`imagine` the loop over the horizon that
     calls the raw modules with static shapes and no TensorDict per step.
 
     Args:
         world_model: ``WorldModelWrapper(transition_model, reward_model)``; the
-            transition writes the next state over the state keys (contract).
+            transition writes the next state over the state keys (README, "Conventions").
         state_spec: observation spec of the state keys WITHOUT the ensemble dim
             (the real env's, un-batched).
         action_spec: the action spec (un-batched).

@@ -26,10 +26,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDictBase
 
 from ceeus_torchrl.envs._mujoco_base import ObjectCentricMujocoEnv
-from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS, SUCCESS
 from ceeus_torchrl.tasks import Task, get_task
 
 
@@ -105,21 +103,6 @@ N_SUBSTEPS = 20
 AGENT_INIT_RANGE = 1.6
 OBJECT_RADIUS_RANGE = (0.3, 1.4)
 MIN_SPACING_RANGE = (0.4, 0.6)
-
-
-def default_objects(n: int) -> list[str]:
-    """An object list of ``n`` objects: one of each type for 4, the original push6 mix for 6.
-
-    6 gives 1 cube, 1 light cube, 2 cylinders and 2 pyramids; other counts
-    cycle through the four types.
-
-    Examples:
-        >>> default_objects(6)
-        ['cube', 'cube_light', 'cylinder', 'cylinder', 'pyramid', 'pyramid']
-    """
-    if n == 6:
-        return ["cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"]
-    return [VALID_OBJECT_TYPES[i % 4] for i in range(n)]
 
 
 def canonical_object_order(objects: Sequence[str]) -> tuple[str, ...]:
@@ -389,18 +372,6 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
             out["goal"] = self._goal
         return out
 
-    def _reset(
-        self, tensordict: TensorDictBase | None = None, **kwargs
-    ) -> TensorDictBase:
-        td = super()._reset(tensordict, **kwargs)
-        if self.goal_dim:  # the initial state may already be (partly) solved
-            success = self.task_def.success(
-                td.get(AGENT_OBS), td.get(OBJECTS_OBS), td.get(OBJECTS_GOAL),
-                form=self.success_form,
-            )
-            td.set(SUCCESS, success.reshape(1))
-        return td
-
     # ------------------------------------------------------------- inspection
     @property
     def goal(self) -> np.ndarray | None:
@@ -421,6 +392,5 @@ __all__ = [
     "PlaygroundObjectType",
     "VALID_OBJECT_TYPES",
     "canonical_object_order",
-    "default_objects",
     "playground_xml",
 ]

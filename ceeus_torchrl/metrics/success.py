@@ -14,12 +14,9 @@ step. How a whole episode is scored is the task's ``scoring``
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 
-EpisodeScoring = Literal["final", "sustained", "max"]
-
+from ceeus_torchrl.tasks.base import EpisodeScoring
 
 
 def _sustained(success: torch.Tensor, window: int) -> torch.Tensor:

@@ -26,7 +26,7 @@ _Model = TypeVar("_Model", bound="EnsembleWorldModel")
 
 
 def transition_in_keys(static_dim: int) -> list:
-    """The contract's ``in_keys`` of a transition model (static only when present).
+    """The ``in_keys`` of a transition model (README, "Conventions") (static only when present).
 
     Args:
         static_dim: static object feature size (0 for none).
@@ -57,7 +57,7 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
     :meth:`_core`, which maps normalised member-first inputs to normalised
     deltas.
 
-    ``forward(agent, objects, [static,] action)`` takes the contract's
+    ``forward(agent, objects, [static,] action)`` takes the
     imagination layout: agent ``[*B, E, d_agent]``, objects ``[*B, E, N, d_obj]``,
     static ``[*B, E, N, d_static]`` or ``[*B, N, d_static]`` (only when
     ``static_dim > 0``), action ``[*B, A]`` (shared by all members) or
@@ -209,7 +209,7 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
     def forward(
         self, agent: torch.Tensor, objects: torch.Tensor, *rest: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predict the next agent and object state (contract layout, see class doc)."""
+        """Predict the next agent and object state (imagination layout, see class doc)."""
         want = 2 if self.static_dim else 1
         if len(rest) != want:
             names = (
@@ -305,7 +305,7 @@ class EnsembleWorldModel(TensorDictModule):
 
     A subclass names its :class:`EnsembleDynamicsNet` in :attr:`net_class`.
     The constructor takes the net's arguments (the class's signature is the
-    net's), builds the net (:attr:`module`) and wraps it with the contract's
+    net's), builds the net (:attr:`module`) and wraps it with the
     keys: it reads :func:`transition_in_keys` and writes the predicted next
     agent and object states over ``("agent", "observation")`` and
     ``("objects", "observation")``.

@@ -18,7 +18,7 @@ from ceeus_torchrl.models._base import EnsembleDynamicsNet, EnsembleWorldModel
 from ceeus_torchrl.models.gnn_inference import PreparedWeights, inference_core
 from ceeus_torchrl.models.layers import EnsembleMLP, add_bias_bmm, off_diagonal
 
-__all__ = ["GNNEnsemble", "GNNEnsembleNet", "off_diagonal"]
+__all__ = ["GNNEnsemble", "GNNEnsembleNet"]
 
 
 class GNNEnsembleNet(EnsembleDynamicsNet):

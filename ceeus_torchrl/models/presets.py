@@ -26,7 +26,7 @@ ENV_DIMS: dict[str, dict[str, int]] = {
         "action_dim": 4,
     },
 }
-"""State/action sizes of the two environments (CONTRACT keys table)."""
+"""State/action sizes of the two environments (the README's "Conventions" keys table)."""
 
 MODEL_KINDS = ("gnn", "mlp")
 """The model kinds with presets: the GNN ensemble and the unstructured MLP baseline."""

@@ -119,6 +119,12 @@ class ICEMConfig:
                 name,
                 "an integer >= 1",
             )
+        for name in ("keep_elites", "shift_elites", "use_mean_actions", "shift_mean"):
+            self._require(isinstance(getattr(self, name), bool), name, "True or False")
+        for name in ("add_mean_sample", "best_skip_first", "elite_std_over_ensemble_copies"):
+            value = getattr(self, name)
+            self._require(value is None or isinstance(value, bool), name, "True, False or None")
+        self._require(not isinstance(self.std_ddof, bool), "std_ddof", "0 or 1")
         for name, choices in _CHOICES.items():
             self._require(
                 getattr(self, name) in choices,

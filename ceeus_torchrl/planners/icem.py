@@ -32,12 +32,13 @@ from ceeus_torchrl.planners.colored_noise import colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
 from ceeus_torchrl.planners.icem_loop import icem_optimize
 
-__all__ = ["ICEMPlanner", "ImaginationEnv"]
+__all__ = ["MATMUL_DTYPES", "ICEMPlanner", "ImaginationEnv"]
 
 logger = logging.getLogger(__name__)
 
 _RESET_KEYS: tuple[NestedKey, ...] = ("is_init", "_reset", "reset", "done")
-_MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+"""``matmul_dtype`` names and the GEMM dtype each selects (``None``: the model's own)."""
 
 
 State = dict[NestedKey, torch.Tensor]
@@ -213,6 +214,11 @@ class ICEMPlanner(MPCPlannerBase):
         **settings: Any,
     ) -> None:
         super().__init__(env=env, action_key=action_key)
+        if config is not None and not isinstance(config, ICEMConfig):
+            raise TypeError(
+                f"ICEMPlanner: config must be an ICEMConfig, got {type(config).__name__} "
+                "(pass single settings as keywords, e.g. planning_horizon=40)"
+            )
         config = (config or ICEMConfig()).replace(**settings)
         self.config = config
         self._cfg = config.resolved()
@@ -242,8 +248,13 @@ class ICEMPlanner(MPCPlannerBase):
 
         if compile is None:
             compile = self._device.type == "cuda" and self.fast_path
+        elif compile and not self.fast_path:
+            raise ValueError(
+                "ICEMPlanner: compile needs an env that implements ImaginationEnv itself "
+                f"(e.g. ObjectCentricModelEnv), not {type(env).__name__}"
+            )
         self._step: Callable | None = None
-        if compile and self.fast_path:
+        if compile:
             kwargs = dict(compile) if isinstance(compile, Mapping) else {}
             self._step = _CompiledOrEager(env.imagine_step, kwargs)
         self.compiled = self._step is not None
@@ -278,11 +289,11 @@ class ICEMPlanner(MPCPlannerBase):
     @staticmethod
     def _matmul_dtype(value: str | torch.dtype | None) -> torch.dtype | None:
         name = "float32" if value is None else str(value).removeprefix("torch.")
-        if name not in _MATMUL_DTYPES:
+        if name not in MATMUL_DTYPES:
             raise ValueError(
-                f"ICEMPlanner: matmul_dtype must be one of {sorted(_MATMUL_DTYPES)}, got {value!r}"
+                f"ICEMPlanner: matmul_dtype must be one of {sorted(MATMUL_DTYPES)}, got {value!r}"
             )
-        return _MATMUL_DTYPES[name]
+        return MATMUL_DTYPES[name]
 
     # ------------------------------------------------------------------ state
     @property
@@ -339,8 +350,11 @@ class ICEMPlanner(MPCPlannerBase):
         self.set_seed(state["seed"])
         for index, gen_state in enumerate(state["generators"]):
             self._generator(index).set_state(gen_state)
-        self._mean, self._elites = state["mean"], state["elites"]
-        self._has_elites = state["has_elites"]
+        # Saved tensors come back on the CPU (map_location): plan on the planner's device.
+        self._mean, self._elites, self._has_elites = (
+            None if state[key] is None else state[key].to(self._device)
+            for key in ("mean", "elites", "has_elites")
+        )
         shape = state["batch_shape"]
         self._batch_shape = None if shape is None else torch.Size(shape)
 
@@ -349,7 +363,11 @@ class ICEMPlanner(MPCPlannerBase):
 
     def _prepare_state(self, tensordict: TensorDictBase, batch: int) -> None:
         """Start fresh on a new batch shape; else reset the envs whose episode just began."""
-        if self._mean is None or self._batch_shape != tensordict.batch_size:
+        if (
+            self._mean is None
+            or self._batch_shape != tensordict.batch_size
+            or self._mean.device != self._device  # the planner was moved
+        ):
             cfg = self._cfg
             self._mean = self._initial_mean(batch)
             self._elites = torch.zeros(

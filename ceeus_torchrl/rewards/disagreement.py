@@ -18,8 +18,10 @@ from torch import nn
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
 
-_KINDS = ("std", "var")
-_SPACES = ("raw", "normalized")
+DISAGREEMENT_KINDS = ("std", "var")
+"""Spread measures of the members' predictions."""
+DISAGREEMENT_SPACES = ("raw", "normalized")
+"""Units the spread is measured in."""
 
 
 def _spread(x: torch.Tensor, dim: int, ddof: int, kind: str) -> torch.Tensor:
@@ -146,14 +148,14 @@ class EnsembleDisagreementReward(TensorDictModule):
         objects_key=OBJECTS_OBS,
         out_key="reward",
     ) -> None:
-        if disagreement not in _KINDS:
+        if disagreement not in DISAGREEMENT_KINDS:
             raise ValueError(
-                f"EnsembleDisagreementReward: disagreement must be one of {_KINDS}, "
+                f"EnsembleDisagreementReward: disagreement must be one of {DISAGREEMENT_KINDS}, "
                 f"got {disagreement!r}"
             )
-        if space not in _SPACES:
+        if space not in DISAGREEMENT_SPACES:
             raise ValueError(
-                f"EnsembleDisagreementReward: space must be one of {_SPACES}, got {space!r}"
+                f"EnsembleDisagreementReward: space must be one of {DISAGREEMENT_SPACES}, got {space!r}"
             )
         if not (use_agent or use_objects):
             raise ValueError(

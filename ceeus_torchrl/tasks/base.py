@@ -18,16 +18,19 @@ imagined ensemble rollout (``[B, E, N, d]``); they return the leading shape.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 import torch
 
 if TYPE_CHECKING:  # the planners package imports the envs, which import the tasks
+    from tensordict import TensorDictBase
+
     from ceeus_torchrl.planners.config import ICEMConfig
 
 __all__ = [
     "EpisodeScoring",
+    "FreePlayTask",
     "Task",
     "get_task",
     "register_task",
@@ -35,8 +38,9 @@ __all__ = [
     "unregister_task",
 ]
 
-EpisodeScoring = str
-"""``"final"``, ``"sustained"`` or ``"max"`` (see :func:`ceeus_torchrl.metrics.episode_score`)."""
+EpisodeScoring = Literal["final", "sustained", "max"]
+"""How an episode is scored (see :func:`ceeus_torchrl.metrics.episode_score`)."""
+SCORINGS: tuple[str, ...] = ("final", "sustained", "max")
 
 ENVS: tuple[str, ...] = ("playground", "construction")
 
@@ -113,6 +117,15 @@ class Task:
         values.update(overrides)
         return ICEMConfig(**values)
 
+    def object_types(self, num_objects: int) -> list[str]:
+        """PLAYGROUND: the object types of an episode with ``num_objects`` objects.
+
+        The default cycles through cube, light cube, cylinder and pyramid (four
+        objects: one of each, the free-play set).
+        """
+        types = ("cube", "cube_light", "cylinder", "pyramid")
+        return [types[i % len(types)] for i in range(num_objects)]
+
     # ----------------------------------------------------------- the task
     def sample_goal(self, env: Any, rng: np.random.Generator) -> np.ndarray | None:
         """Draw the goals ``[N, goal_dim]`` of a new episode (``None``: no goal).
@@ -171,6 +184,28 @@ class Task:
         return f"{type(self).__name__}(env={self.env!r}, name={self.name!r})"
 
 
+class FreePlayTask(Task):
+    """Base of the free-play tasks: no goal; the loop sizes of Table S1 and the metrics.
+
+    Attributes:
+        episodes_per_iteration: episodes collected per free-play iteration.
+        iterations: free-play iterations of a full run.
+    """
+
+    episodes_per_iteration: ClassVar[int]
+    iterations: ClassVar[int]
+
+    def interaction_metrics(
+        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "position"
+    ) -> dict[str, float]:
+        """How the agent interacted with the objects in ``transitions`` (fractions of steps)."""
+        raise NotImplementedError
+
+    def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
+        """A fixed set of episodes (batch ``[episodes, T]``) to test the world model on."""
+        raise NotImplementedError
+
+
 _REGISTRY: dict[tuple[str, str], Task] = {}
 
 
@@ -181,16 +216,24 @@ def register_task(cls: type[Task]) -> type[Task]:
         ValueError: when the class lacks a required attribute, names an unknown
             env or a task of that env is already registered under its name.
     """
-    for attr in ("name", "env", "num_objects", "episode_steps"):
+    required = ["name", "env", "num_objects", "episode_steps"]
+    if issubclass(cls, FreePlayTask):
+        required += ["episodes_per_iteration", "iterations"]
+    for attr in required:
         if not hasattr(cls, attr):
             raise ValueError(f"register_task: {cls.__name__} must set {attr!r}")
+    if cls.scoring not in SCORINGS:
+        raise ValueError(
+            f"register_task: {cls.__name__}.scoring must be one of {SCORINGS}, got {cls.scoring!r}"
+        )
     if cls.env not in ENVS:
         raise ValueError(f"register_task: {cls.__name__}.env must be one of {ENVS}, got {cls.env!r}")
     key = (cls.env, cls.name)
     if key in _REGISTRY:
         raise ValueError(f"register_task: a {cls.env} task named {cls.name!r} already exists")
     task = cls()
-    task.planner_config()  # fail now, not at the first episode, on a bad planner setting
+    for profile in ("paper", "original"):  # fail now, not at the first episode
+        task.planner_config(profile)
     _REGISTRY[key] = task
     return cls
 

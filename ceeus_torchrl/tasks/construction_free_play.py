@@ -12,11 +12,11 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from ceeus_torchrl.tasks.base import Task, register_task
+from ceeus_torchrl.tasks.base import FreePlayTask, register_task
 
 
 @register_task
-class ConstructionFreePlay(Task):
+class ConstructionFreePlay(FreePlayTask):
     """CONSTRUCTION free play (the intrinsic phase).
 
     Examples:

@@ -11,11 +11,11 @@ from typing import Any
 
 from tensordict import TensorDictBase
 
-from ceeus_torchrl.tasks.base import Task, register_task
+from ceeus_torchrl.tasks.base import FreePlayTask, register_task
 
 
 @register_task
-class PlaygroundFreePlay(Task):
+class PlaygroundFreePlay(FreePlayTask):
     """PLAYGROUND free play (the intrinsic phase).
 
     Examples:

@@ -138,6 +138,12 @@ class Push(Task):
         """500 steps, or 700 with more than five objects (the original push6)."""
         return 700 if num_objects > 5 else self.episode_steps
 
+    def object_types(self, num_objects: int) -> list[str]:
+        """Six objects: the original push6 mix (1 cube, 1 light cube, 2 cylinders, 2 pyramids)."""
+        if num_objects == 6:
+            return ["cube", "cube_light", "cylinder", "cylinder", "pyramid", "pyramid"]
+        return super().object_types(num_objects)
+
     def sample_goal(self, env: Any, rng: np.random.Generator) -> np.ndarray:
         target = rng.uniform(-PUSH_GOAL_RANGE, PUSH_GOAL_RANGE, size=2)
         return np.broadcast_to(target, (env.num_objects, 2)).copy()
