@@ -21,7 +21,6 @@ from ceeus_torchrl.models.mlp import MLPEnsemble, MLPEnsembleNet
 from ceeus_torchrl.models.normalizer import RunningNormalizer
 from ceeus_torchrl.models.presets import ENV_DIMS, TrainingPreset, training_preset
 from ceeus_torchrl.models.training import (
-    TRAINING_PRESETS,
     EnsembleTrainer,
     TrainResult,
     Transitions,
@@ -30,7 +29,6 @@ from ceeus_torchrl.models.training import (
 
 __all__: list[str] = [
     "ENV_DIMS",
-    "TRAINING_PRESETS",
     "EnsembleLayerNorm",
     "EnsembleLinear",
     "EnsembleMLP",

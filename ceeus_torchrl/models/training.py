@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 from typing import Any
 
 import torch
@@ -29,32 +28,16 @@ from torchrl.data import ReplayBuffer
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models._base import EnsembleDynamicsNet
 from ceeus_torchrl.models.presets import (
-    ENV_DIMS,
-    MODEL_KINDS,
     NORMALIZER_MODES,
     training_preset,
 )
 
 __all__ = [
-    "TRAINING_PRESETS",
     "EnsembleTrainer",
     "TrainResult",
     "Transitions",
     "read_transitions",
 ]
-
-TRAINING_PRESETS: Mapping[tuple[str, str], dict[str, Any]] = MappingProxyType(
-    {
-        (kind, env): training_preset(env, kind).trainer_kwargs()
-        for kind in MODEL_KINDS
-        for env in ENV_DIMS
-    }
-)
-"""The :class:`EnsembleTrainer` arguments of :func:`training_preset`, keyed ``(kind, env)``.
-
-Read-only and derived from the presets; kept for older callers.
-"""
-
 
 @dataclass
 class Transitions:
