@@ -40,7 +40,11 @@ class _TaskRewardNet(nn.Module):
         super().__init__()
         self.task = task
         self.form = form
-        self.constants = dict(constants)
+        # Tensor constants are buffers, so that ``.to(device)`` moves them.
+        self.constants = {k: v for k, v in constants.items() if not torch.is_tensor(v)}
+        self._tensor_constants = [k for k, v in constants.items() if torch.is_tensor(v)]
+        for key in self._tensor_constants:
+            self.register_buffer(f"constant_{key}", constants[key].clone(), persistent=False)
         self.members = members
         self.member_mean = member_mean
         self.context: dict[str, torch.Tensor] | None = None
@@ -57,9 +61,10 @@ class _TaskRewardNet(nn.Module):
                     "(ObjectCentricModelEnv does this)"
                 )
             context = {}
-        reward = self.task.reward(
-            agent, objects, goal, form=self.form, **self.constants, **context
-        )
+        constants = dict(self.constants)
+        for key in self._tensor_constants:
+            constants[key] = getattr(self, f"constant_{key}")
+        reward = self.task.reward(agent, objects, goal, form=self.form, **constants, **context)
         if self.members and self.member_mean:
             return reward.mean(-1, keepdim=True)
         return reward.unsqueeze(-1)
