@@ -7,7 +7,8 @@ run directory; the ensemble is retrained on all data; interaction metrics,
 losses and timings are logged. Checkpoints are atomic and a stopped run
 resumes where its last checkpoint left it. The config is
 ``configs.FreePlayConfig`` with the paper's values from the library
-(``--cfg job`` prints it).
+(``--cfg job`` prints it as composed; ``config.yaml`` holds it as run, the
+planner after ``planner.profile``).
 
     python recipes/cee_us.py env=construction               # paper settings
     python recipes/cee_us.py env=playground budget=smoke    # minutes on a CPU
@@ -35,6 +36,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
 from ceeus_torchrl.tasks import get_task
+from ceeus_torchrl.tasks.base import FreePlayTask
 
 # The schema and the env / model options, generated from the library's registries.
 configs.register_free_play()
@@ -44,6 +46,7 @@ configs.register_free_play()
 def main(raw: DictConfig) -> None:
     # Hydra's job directory: output_dir, or output_dir/<job number> under --multirun.
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
+    overrides = HydraConfig.get().overrides.task  # this command line's key=value list
     resume = utils.find_resume_state(run_dir)
     resume_state = None
     if resume is not None:
@@ -53,10 +56,15 @@ def main(raw: DictConfig) -> None:
                 "resume it (resume=auto or true) or choose another output_dir"
             )
         resume_state = utils.read_resume_state(resume)
-        raw = utils.resumed_config(raw, resume_state["config"], HydraConfig.get().overrides.task)
+        # The run's own saved config (its planner as resolved when it started).
+        cfg = utils.resumed_config(raw, resume_state["config"], overrides)
     elif raw.resume is True:
         raise utils.ConfigError(f"resume=true but {run_dir} holds no checkpoint to resume from")
-    cfg: configs.FreePlayConfig = configs.load(raw)  # exits naming the key of a bad value
+    else:
+        # Checked (exits naming the key of a bad value), its planner resolved once for
+        # planner.profile: config.yaml, the hparams and the resume state hold the planner
+        # that runs (--cfg job prints the config as composed, before this resolution).
+        cfg = utils.new_run_config(raw, overrides)
     if cfg.video:
         utils.require_rendering("video=true")
     if cfg.num_threads is not None:
@@ -66,13 +74,13 @@ def main(raw: DictConfig) -> None:
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
 
     # Environment, world model, intrinsic reward, model env and planner.
-    task = get_task(cfg.env.name, "free_play")
+    task: FreePlayTask = get_task(cfg.env.name, "free_play")
     env = utils.make_env(cfg.env.name, "free_play", device=device, seed=cfg.seed,
                          max_episode_steps=cfg.env.episode_length, **cfg.env.env_kwargs())
     model = utils.make_world_model(cfg.model, env).to(device)
     trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
     reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
-    planner = utils.make_planner(configs.planner_config(cfg.planner, task), env, model, reward,
+    planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
                                  seed=cfg.seed, compile=cfg.planner.compile,
                                  matmul_dtype=cfg.planner.matmul_dtype)
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,10 +26,16 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
-from ceeus_torchrl.envs.playground import default_objects
+from ceeus_torchrl.envs.construction import MAX_BLOCKS
+from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
 from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble, training_preset
+from ceeus_torchrl.models.layers import INIT_MODES
+from ceeus_torchrl.models.presets import NORMALIZER_MODES
 from ceeus_torchrl.planners import ICEMConfig
+from ceeus_torchrl.planners.icem import MATMUL_DTYPES
+from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
 from ceeus_torchrl.tasks import Task, get_task, task_names
+from ceeus_torchrl.tasks.base import FreePlayTask
 
 
 def _require(section: object, ok: bool, name: str, expected: str) -> None:
@@ -61,30 +67,11 @@ class PlannerSection(ICEMConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _one_of(self, "matmul_dtype", ("float32", "bfloat16"))
+        _one_of(self, "matmul_dtype", tuple(MATMUL_DTYPES))
 
     def icem(self) -> ICEMConfig:
         """The :class:`ICEMConfig` fields alone."""
         return ICEMConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ICEMConfig)})
-
-
-def planner_config(section: PlannerSection, task: Task) -> ICEMConfig:
-    """The planner settings for ``task``, after ``planner.profile``.
-
-    The config holds the task's paper values (Tables S3/S4). With
-    ``profile=original`` the task's original-code values replace them
-    (``docs/deviations.md`` D4, D5, D23), except for fields set to anything
-    but the paper value (on the command line or by ``budget=smoke``): those
-    keep the value set.
-    """
-    config = section.icem()
-    if config.profile == "original":
-        paper, original = task.planner_config("paper"), task.planner_config("original")
-        config = config.replace(**{
-            f.name: getattr(original, f.name) for f in dataclasses.fields(ICEMConfig)
-            if getattr(config, f.name) == getattr(paper, f.name)
-        })
-    return config
 
 
 @dataclass
@@ -108,6 +95,13 @@ class EnvSection:
 class PlaygroundSection(EnvSection):
     objects: list[str] = MISSING
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(self, 1 <= len(self.objects) <= MAX_OBJECTS
+                 and all(o in VALID_OBJECT_TYPES for o in self.objects), "objects",
+                 f"1 to {MAX_OBJECTS} object types out of "
+                 + ", ".join(repr(o) for o in VALID_OBJECT_TYPES))
+
     def env_kwargs(self) -> dict[str, Any]:
         return {"objects": list(self.objects)}
 
@@ -115,6 +109,10 @@ class PlaygroundSection(EnvSection):
 @dataclass
 class ConstructionSection(EnvSection):
     num_blocks: int = MISSING
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(self, 1 <= self.num_blocks <= MAX_BLOCKS, "num_blocks", f"in 1..{MAX_BLOCKS}")
 
     def env_kwargs(self) -> dict[str, Any]:
         return {"num_blocks": self.num_blocks}
@@ -141,7 +139,7 @@ class TrainSection:
         _require(self, self.lr > 0, "lr", "> 0")
         _require(self, self.weight_decay >= 0, "weight_decay", ">= 0")
         _require(self, self.adam_eps > 0, "adam_eps", "> 0")
-        _one_of(self, "normalizer_mode", ("running", "full_buffer"))
+        _one_of(self, "normalizer_mode", NORMALIZER_MODES)
 
 
 @dataclass
@@ -157,6 +155,7 @@ class ModelSection:
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "hidden", "num_layers")
+        _one_of(self, "init", INIT_MODES)
         # Disagreement needs at least two members.
         _at_least(self, 2, "ensemble_size")
 
@@ -189,8 +188,8 @@ class IntrinsicRewardSection:
     space: str = "raw"  # raw (the original) | normalized
 
     def __post_init__(self) -> None:
-        _one_of(self, "disagreement", ("std", "var"))
-        _one_of(self, "space", ("raw", "normalized"))
+        _one_of(self, "disagreement", DISAGREEMENT_KINDS)
+        _one_of(self, "space", DISAGREEMENT_SPACES)
 
 
 @dataclass
@@ -288,8 +287,50 @@ class ZeroShotConfig(RecipeConfig):
         super().__post_init__()
         _require(self, self.env == self.task.env, "env",
                  f"{self.task.env!r}, the env of task={self.task.name}")
-        _require(self, 1 <= self.num_objects <= 8, "num_objects", "in 1..8")
+        limit = MAX_OBJECTS if self.env == "playground" else MAX_BLOCKS
+        _require(self, 1 <= self.num_objects <= limit, "num_objects", f"in 1..{limit}")
         _at_least(self, 1, "episodes")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env constructor's object, reward and success arguments for the task."""
+        task = get_task(self.env, self.task.name)
+        objects = ({"objects": task.object_types(self.num_objects)} if self.env == "playground"
+                   else {"num_blocks": self.num_objects})
+        return {**objects, "reward_form": self.task.reward_form,
+                "success_form": self.task.success_form}
+
+
+# ------------------------------------------------------- planner.profile
+def named_keys(overrides: Iterable[str]) -> set[str]:
+    """The keys that command-line overrides (Hydra's ``overrides.task``) name.
+
+    ``planner.init_std`` for ``planner.init_std=0.5``, ``++planner.init_std=0.5`` or
+    ``~planner.init_std``; ``env`` for the group option ``env=playground``.
+    """
+    return {o.lstrip("+~").split("=")[0] for o in overrides}
+
+
+def resolve_planner(cfg: RecipeConfig, task: Task, overrides: Iterable[str]) -> RecipeConfig:
+    """``cfg`` with the planner settings for ``task`` after ``planner.profile``.
+
+    The config holds the task's paper values (Tables S3/S4). With
+    ``profile=original`` the task's original-code values replace them
+    (``docs/deviations.md`` D4, D5, D23), except where the user set a value:
+    the planner keys the command line's ``overrides`` name (even to the paper
+    value) and the fields set to anything but the paper value (by
+    ``budget=smoke``) keep the value set. A new run resolves its planner once,
+    at start-up, so that ``config.yaml``, the hparams and the resume state hold
+    the values that run; a resumed run keeps its saved planner.
+    """
+    if cfg.planner.profile != "original":
+        return cfg
+    named = named_keys(overrides)
+    paper, original = task.planner_config("paper"), task.planner_config("original")
+    planner = cfg.planner.replace(**{
+        f.name: getattr(original, f.name) for f in dataclasses.fields(ICEMConfig)
+        if f"planner.{f.name}" not in named and getattr(cfg.planner, f.name) == getattr(paper, f.name)
+    })
+    return dataclasses.replace(cfg, planner=planner)
 
 
 # ----------------------------------------------------------- ConfigStore
@@ -330,9 +371,9 @@ def register_free_play() -> None:
     cs = ConfigStore.instance()
     cs.store(name="cee_us_schema", node=schema(FreePlayConfig))
     for env, section in ENV_SECTIONS.items():
-        task = get_task(env, "free_play")
+        task: FreePlayTask = get_task(env, "free_play")
         n = task.num_objects
-        objects = {"objects": default_objects(n)} if env == "playground" else {"num_blocks": n}
+        objects = {"objects": task.object_types(n)} if env == "playground" else {"num_blocks": n}
         cs.store(group="env", name=env, package="_global_", node={
             "env": _node(section, name=env, episode_length=task.episode_length(n),
                          episodes_per_iteration=task.episodes_per_iteration,

@@ -27,6 +27,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from ceeus_torchrl.tasks import get_task  # noqa: E402
+
 if TYPE_CHECKING:
     from torchrl.envs import EnvBase, TransformedEnv
 
@@ -377,23 +379,39 @@ def flat_config(cfg: object) -> dict[str, object]:
     return _flatten(cfg)
 
 
-def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) -> DictConfig:
+def new_run_config(cfg: DictConfig, overrides: Iterable[str]) -> configs.FreePlayConfig:
+    """The config of a new run, checked, its planner resolved once (``planner.profile``).
+
+    ``overrides``: the command line's (Hydra's ``overrides.task``); the planner
+    keys it names keep their values (:func:`configs.resolve_planner`). The run
+    saves this config (``config.yaml``, hparams, resume state), so it says what ran.
+    """
+    new = configs.load(cfg)
+    return configs.resolve_planner(new, get_task(new.env.name, "free_play"), overrides)
+
+
+def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) -> configs.FreePlayConfig:
     """The saved config of a run, with this command line's resumable keys applied.
 
-    A resumed run keeps its own settings, so they need not be typed again. A
-    command-line override that would change any other setting of the run
-    (``RESUMABLE_KEYS`` aside) raises :class:`ConfigError` listing the keys.
+    A resumed run keeps its own settings, its planner as resolved when the run
+    started, so they need not be typed again. The command line may change only
+    ``RESUMABLE_KEYS``: each other key it names (``seed=3``) must keep the run's
+    value, and with a group option (``env=``, ``model=``, ``model_preset=``,
+    ``budget=``: it names no single key but sets many) the whole config it
+    composes, checked and resolved as a new run's, must be the run's, as when
+    re-running the run's own command line. Otherwise raises
+    :class:`ConfigError` listing the keys that differ.
     """
+    overrides = list(overrides)
     current, old = flat_config(cfg), flat_config(dict(saved))
-    roots = {o.lstrip("+~").split("=")[0] for o in overrides}
-    # A group override (env=..., model=...) names its option; compare that.
-    roots = {f"{r}.name" if r in ("env", "model") else r for r in roots}
+    named = configs.named_keys(overrides)
+    if not named <= current.keys():  # a group option: every key, the planner resolved
+        current = flat_config(new_run_config(cfg, overrides))
+        named = current.keys() | old.keys()
     conflicts = [
         f"{key}: the run has {old.get(key)!r}, the command line gives {current.get(key)!r}"
-        for key in sorted(current.keys() | old.keys())
-        if key.split(".")[0] not in RESUMABLE_KEYS
-        and current.get(key) != old.get(key)
-        and any(key == r or key.startswith(f"{r}.") for r in roots)
+        for key in sorted(named)
+        if key.split(".")[0] not in RESUMABLE_KEYS and current.get(key) != old.get(key)
     ]
     if conflicts:
         raise ConfigError(
@@ -406,7 +424,7 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
         raise ConfigError(f"the run's saved config does not fit this recipe: {err}") from err
     for key in RESUMABLE_KEYS:
         merged[key] = cfg[key]
-    return merged
+    return configs.load(merged)
 
 
 def find_resume_state(run_dir: Path) -> Path | None:

@@ -30,7 +30,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from ceeus_torchrl.envs.playground import default_objects
 from ceeus_torchrl.metrics import episode_score
 from ceeus_torchrl.models import load_world_model
 from ceeus_torchrl.rewards import TaskReward
@@ -55,6 +54,10 @@ def checkpoint_file(path: str) -> Path:
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
 def main(raw: DictConfig) -> None:
     cfg: configs.ZeroShotConfig = configs.load(raw)  # exits naming the key of a bad value
+    task = get_task(cfg.env, cfg.task.name)
+    # The planner after planner.profile, resolved once, so config.yaml holds what runs
+    # (--cfg job prints the config as composed, before this resolution).
+    cfg = configs.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
     if cfg.video:
         utils.require_rendering("video=true")
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
@@ -73,20 +76,15 @@ def main(raw: DictConfig) -> None:
     extra = model.checkpoint_extra
     model.eval()
 
-    task = get_task(cfg.env, cfg.task.name)
     steps = cfg.task.episode_length
     if steps is None:  # the task's own length for the object count
         steps = task.episode_length(cfg.num_objects)
-    if cfg.env == "playground":
-        env_kwargs = {"objects": default_objects(cfg.num_objects), "success_form": cfg.task.success_form}
-    else:
-        env_kwargs = {"num_blocks": cfg.num_objects}
     env = utils.make_env(cfg.env, cfg.task.name, device=device, seed=cfg.seed,
-                         max_episode_steps=steps, reward_form=cfg.task.reward_form, **env_kwargs)
+                         max_episode_steps=steps, **cfg.env_kwargs())
     # Per-member rewards: the planner reduces each member's trajectory over time
     # before averaging over members (docs/method.md; matters for cost_along_trajectory=best).
     reward = TaskReward.from_env(env, member_mean=False).to(device)
-    planner = utils.make_planner(configs.planner_config(cfg.planner, task), env, model, reward,
+    planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
                                  seed=cfg.seed, compile=cfg.planner.compile,
                                  matmul_dtype=cfg.planner.matmul_dtype)
 

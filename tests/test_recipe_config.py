@@ -121,10 +121,22 @@ def test_zero_shot_table_s4_values():
     assert (stack.use_mean_actions, stack.cost_along_trajectory) == (False, "best")
 
 
+def test_zero_shot_env_arguments_come_from_the_task():
+    push = _load("zero_shot", "task=push", "checkpoint=x", "num_objects=6",
+                 "task.success_form=original")
+    assert push.env_kwargs() == {
+        "objects": get_task("playground", "push").object_types(6),  # the push6 mix
+        "reward_form": "paper", "success_form": "original",
+    }
+    assert push.env_kwargs()["objects"].count("pyramid") == 2
+    stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3")
+    assert stack.env_kwargs() == {"num_blocks": 3, "reward_form": "paper", "success_form": "paper"}
+
+
 # ------------------------------------------------------- planner.profile
 def _resolved(recipe: str, task, *overrides: str):
     cfg = _load(recipe, *overrides)
-    return configs.planner_config(cfg.planner, task)
+    return configs.resolve_planner(cfg, task, overrides).planner
 
 
 def test_original_profile_takes_the_tasks_original_values_unless_set():
@@ -145,6 +157,20 @@ def test_original_profile_takes_the_tasks_original_values_unless_set():
     assert _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x").shift_elites
 
 
+def test_original_profile_keeps_values_named_on_the_command_line_even_the_papers():
+    construction = get_task("construction", "free_play")
+    for named in ("planner.init_std=0.5", "++planner.init_std=0.5"):
+        resolved = _resolved("cee_us", construction, "env=construction",
+                             "planner.profile=original", named)
+        assert (resolved.profile, resolved.init_std) == ("original", 0.5), named
+    pick = get_task("construction", "pick_and_place")
+    assert _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x",
+                     "planner.profile=original", "planner.shift_elites=true").shift_elites
+    # A key of another section that merely ends like a planner field changes nothing.
+    assert _resolved("cee_us", construction, "planner.profile=original",
+                     "model.train.epochs=3").init_std == 0.8
+
+
 # ------------------------------------------------------------ bad values
 @pytest.mark.parametrize(
     "overrides,named",
@@ -162,7 +188,13 @@ def test_original_profile_takes_the_tasks_original_values_unless_set():
      (["model.train.lr=0"], "model.train.lr"),
      (["env.iterations=0"], "env.iterations"),
      (["resume=maybe"], "resume"),
-     (["logger=csvv"], "logger")],
+     (["logger=csvv"], "logger"),
+     (["env.objects=[]"], "env.objects"),
+     (["env.objects=[cube,cube,cube,cube,cube,cube,cube,cube,cube]"], "env.objects"),
+     (["env.objects=[cube,foo]"], "env.objects"),
+     (["model.init=foo"], "model.init"),
+     (["model.train.normalizer_mode=all"], "model.train.normalizer_mode"),
+     (["intrinsic_reward.disagreement=max"], "intrinsic_reward.disagreement")],
 )
 def test_free_play_bad_values_exit_naming_the_key(overrides, named):
     with pytest.raises(SystemExit) as exit_:
@@ -170,6 +202,14 @@ def test_free_play_bad_values_exit_naming_the_key(overrides, named):
     message = str(exit_.value.code)
     assert message.startswith("config error: ") and "\n" not in message
     assert f" {named}" in message, message
+
+
+@pytest.mark.parametrize("blocks", [0, 9])
+def test_construction_block_count_is_checked(blocks):
+    with pytest.raises(SystemExit, match=r"^config error: env.num_blocks: .*1\.\.8"):
+        _load("cee_us", "env=construction", f"env.num_blocks={blocks}")
+    with pytest.raises(SystemExit, match="num_objects"):
+        _load("zero_shot", "task=stack", "checkpoint=x", f"num_objects={blocks}")
 
 
 @pytest.mark.parametrize(
@@ -226,19 +266,67 @@ def test_zero_shot_accepts_the_readme_options():
 
 
 # ------------------------------------------------------------------ resume
+def _new_run(*overrides: str):
+    """The config a new free-play run saves, as ``cee_us.py`` gets it."""
+    return utils.new_run_config(_compose("cee_us", *overrides), overrides)
+
+
+def _resume(saved, *overrides: str):
+    return utils.resumed_config(_compose("cee_us", *overrides), dataclasses.asdict(saved),
+                                overrides)
+
+
 def test_resumed_config_keeps_the_runs_settings():
-    saved = dataclasses.asdict(_load("cee_us", "env=playground", "budget=smoke", "seed=4"))
+    saved = dataclasses.asdict(_new_run("env=playground", "budget=smoke", "seed=4"))
     # The command line names only output_dir (and a resumable key): the run's own settings return.
-    raw = utils.resumed_config(_compose("cee_us", "output_dir=x", "device=cpu"), saved,
+    cfg = utils.resumed_config(_compose("cee_us", "output_dir=x", "device=cpu"), saved,
                                ["output_dir=x", "device=cpu"])
-    resumed = dataclasses.asdict(configs.load(raw))
+    resumed = dataclasses.asdict(cfg)
     assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
     for key in saved.keys() - set(utils.RESUMABLE_KEYS):
         assert resumed[key] == saved[key], key
-    assert isinstance(configs.load(raw).env, configs.PlaygroundSection)
+    assert isinstance(cfg.env, configs.PlaygroundSection)
     with pytest.raises(utils.ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
         utils.resumed_config(_compose("cee_us", "seed=3", "planner.num_samples=8"), saved,
                              ["seed=3", "planner.num_samples=8"])
+
+
+def test_a_new_run_saves_its_planner_resolved_and_a_resumed_run_keeps_it():
+    # What config.yaml, the hparams and the resume state are written from.
+    assert _new_run("env=construction", "planner.profile=original").planner.init_std == 0.8
+    assert _new_run("env=construction").planner.init_std == 0.5
+    # The explicit paper value of the original command line survives the resume: the saved
+    # planner is the run's, not resolved again.
+    explicit = ("env=construction", "budget=smoke", "planner.profile=original",
+                "planner.init_std=0.5")
+    saved = _new_run(*explicit)
+    assert saved.planner.init_std == 0.5
+    for command_line in (["output_dir=x"], [*explicit, "output_dir=x"]):
+        resumed = _resume(saved, *command_line)
+        assert resumed.planner == saved.planner, command_line
+
+
+def test_resume_accepts_group_options_that_compose_to_the_runs_settings():
+    for original in (["env=playground", "budget=smoke"],
+                     ["env=construction", "budget=smoke", "planner.profile=original"],
+                     ["env=playground", "model=mlp", "seed=2"]):
+        saved = _new_run(*original)
+        resumed = _resume(saved, *original, "output_dir=x", "logger=tensorboard")
+        assert (resumed.output_dir, resumed.logger) == ("x", "tensorboard")
+        assert resumed.planner == saved.planner and resumed.env == saved.env
+
+
+@pytest.mark.parametrize(
+    "command_line,named",
+    [(["env=playground", "budget=paper"], "env.iterations"),
+     (["budget=smoke"], "env.name"),  # composes a CONSTRUCTION run
+     (["env=playground", "budget=smoke", "model_preset=construction_gnn"], "model.hidden"),
+     (["env=playground", "budget=smoke", "model=mlp"], "model.name")],
+)
+def test_resume_refuses_group_options_that_change_the_run(command_line, named):
+    saved = _new_run("env=playground", "budget=smoke")
+    with pytest.raises(utils.ConfigError, match=rf"(?s)different settings.*\n  {named}: the run has"):
+        _resume(saved, *command_line, "output_dir=x")
 
 
 if __name__ == "__main__":

@@ -71,6 +71,12 @@ def test_resume_keeps_the_runs_settings(playground_run: Path):
     # No need to retype the run's overrides: the finished run is simply complete.
     run_recipe("cee_us.py", f"output_dir={playground_run}")
     assert load_state(playground_run / "resume" / "state.pt")["iteration"] == 2
+    # Re-running the run's own command line (group options included) resumes it too...
+    free_play(playground_run, "playground")
+    # ...but a group option that changes the run's settings is refused, naming them.
+    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "env=playground",
+                      "budget=paper", check=False)
+    assert proc.returncode != 0 and "env.iterations: the run has 2" in proc.stderr
     # Changing a setting of the run is refused, naming it.
     proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "seed=3",
                       "planner.num_samples=8", check=False)
@@ -114,9 +120,15 @@ def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
 @pytest.mark.slow
 def test_free_play_and_zero_shot_construction(tmp_path: Path):
     run = tmp_path / "run"
-    free_play(run, "construction")
+    free_play(run, "construction", "planner.profile=original")
     rows = (run / "logs" / "scalars" / "interaction" / "rel_air_time.csv").read_text()
     assert len(rows.splitlines()) == 2
+    # config.yaml and the resume state hold the planner that ran (D4: the original's 0.8),
+    # and so does a resumed run of the same command line.
+    assert "init_std: 0.8" in (run / "config.yaml").read_text()
+    assert load_state(run / "resume" / "state.pt")["config"]["planner"]["init_std"] == 0.8
+    free_play(run, "construction", "planner.profile=original")
+    assert "init_std: 0.8" in (run / "config.yaml").read_text()
     out = tmp_path / "zs"
     run_recipe("zero_shot.py", "env=construction", "task=stack", f"checkpoint={run}",
                "episodes=1", "task.episode_length=3", "planner.planning_horizon=3",
