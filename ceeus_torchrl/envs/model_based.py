@@ -20,7 +20,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import WorldModelWrapper
 
 from ceeus_torchrl.keys import ACTION, REWARD_PER_MEMBER
-from ceeus_torchrl.planners.icem import State, StepFn
+from ceeus_torchrl.planners.imagination import State, StepFn
 
 __all__ = ["REWARD_PER_MEMBER", "ObjectCentricModelEnv"]
 

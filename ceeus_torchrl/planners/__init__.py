@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from ceeus_torchrl.planners.colored_noise import colored_noise, colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
-from ceeus_torchrl.planners.icem import ICEMPlanner, ImaginationEnv
+from ceeus_torchrl.planners.icem import ICEMPlanner
 from ceeus_torchrl.planners.icem_loop import ICEMResult, icem_optimize
+from ceeus_torchrl.planners.imagination import ImaginationEnv, implements_imagination
 
 __all__: list[str] = [
     "ICEMConfig",
@@ -15,4 +16,5 @@ __all__: list[str] = [
     "colored_noise",
     "colored_noise_actions",
     "icem_optimize",
+    "implements_imagination",
 ]

@@ -13,13 +13,11 @@ rewards after the first ``done`` ignored.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import warnings
 from collections.abc import Callable, Mapping
-from contextlib import AbstractContextManager
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Literal
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -31,58 +29,15 @@ from ceeus_torchrl.keys import REWARD_PER_MEMBER
 from ceeus_torchrl.planners.colored_noise import colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
 from ceeus_torchrl.planners.icem_loop import icem_optimize
+from ceeus_torchrl.planners.imagination import implements_imagination
 
-__all__ = ["MATMUL_DTYPES", "ICEMPlanner", "ImaginationEnv"]
+__all__ = ["MATMUL_DTYPES", "ICEMPlanner"]
 
 logger = logging.getLogger(__name__)
 
 _RESET_KEYS: tuple[NestedKey, ...] = ("is_init", "_reset", "reset", "done")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 """``matmul_dtype`` names and the GEMM dtype each selects (``None``: the model's own)."""
-
-
-State = dict[NestedKey, torch.Tensor]
-StepFn = Callable[[State, torch.Tensor], tuple[State, torch.Tensor]]
-
-
-@runtime_checkable
-class ImaginationEnv(Protocol):
-    """What a planner's tensor fast path needs from a model env.
-
-    ``ensemble_size`` is E. :meth:`expand_state` turns a real TensorDict of
-    batch ``[*B]`` into the tensors ``{key: [*B, E, ...]}`` the models read;
-    :meth:`imagine_step` advances them one step under a shared action
-    ``[*B, A]`` and returns the reward ``[*B]`` (member mean) or ``[*B, E]``
-    (per member); :meth:`imagine` runs the horizon (optionally with a
-    replacement for :meth:`imagine_step`, e.g. its compiled form) and resets
-    the reward's per-rollout context first; :meth:`prepared` lets the models
-    precompute inference weights for a block of calls.
-    """
-
-    ensemble_size: int
-
-    def expand_state(self, tensordict: TensorDictBase) -> State: ...
-
-    def imagine_step(self, state: State, action: torch.Tensor) -> tuple[State, torch.Tensor]: ...
-
-    def imagine(
-        self, state: Mapping[NestedKey, torch.Tensor], actions: torch.Tensor, *,
-        step: StepFn | None = None,
-    ) -> torch.Tensor: ...
-
-    def prepared(self, matmul_dtype: torch.dtype | None = None) -> AbstractContextManager: ...
-
-
-
-def _implements_imagination(env: EnvBase) -> bool:
-    """Whether ``env`` itself implements :class:`ImaginationEnv`.
-
-    Looked up statically (as Python 3.12's protocol check does), so that a
-    ``TransformedEnv``, which forwards attributes to its base env, plans
-    through ``env.rollout`` and its transforms on every Python version.
-    """
-    names = ("ensemble_size", "expand_state", "imagine_step", "imagine", "prepared")
-    return all(inspect.getattr_static(env, name, None) is not None for name in names)
 
 
 class _CompiledOrEager:
@@ -223,7 +178,7 @@ class ICEMPlanner(MPCPlannerBase):
         self.config = config
         self._cfg = config.resolved()
         self.reward_key = reward_key
-        self.fast_path = _implements_imagination(env)
+        self.fast_path = implements_imagination(env)
         if ensemble_size is None:
             ensemble_size = getattr(env, "ensemble_size", 1)
         self.ensemble_size = int(ensemble_size)
