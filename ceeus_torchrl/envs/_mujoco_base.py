@@ -132,13 +132,6 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         goal = self.task_def.sample_goal(self, self._rng)
         self._goal = None if goal is None else np.asarray(goal, dtype=np.float64)
 
-    def _task_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        obs = self._observation()
-        goal = obs.get("goal")
-        def tensor(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
-
-        return tensor(obs["agent"]), tensor(obs["objects"]), None if goal is None else tensor(goal)
 
     def sync_task_state(self) -> None:
         """Recompute the task's bookkeeping from the current simulator state.
@@ -150,7 +143,10 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         """
         self.stable_count = 0
         self._task_constants = self.task_def.constants(self)
-        self._task_context = self.task_def.state_context(*self._task_tensors())
+        obs = self._observation_tensors()
+        self._task_context = self.task_def.state_context(
+            obs["agent"], obs["objects"], obs.get("goal")
+        )
 
     def _reward_and_success(self, obs: dict[str, torch.Tensor]) -> tuple[float, float]:
         """The task reward and the solved fraction at the new state."""
@@ -200,12 +196,15 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         """Restore a state from :meth:`rng_state` or :attr:`last_reset_rng_state`."""
         self._rng.bit_generator.state = copy.deepcopy(state)
 
-    def _observation_td(self) -> tuple[TensorDict, dict[str, torch.Tensor]]:
-        arrays = self._observation()
-        tensors = {
+    def _observation_tensors(self) -> dict[str, torch.Tensor]:
+        """:meth:`_observation` as float32 tensors on the env's device."""
+        return {
             k: torch.as_tensor(np.asarray(v, dtype=np.float32), device=self.device)
-            for k, v in arrays.items()
+            for k, v in self._observation().items()
         }
+
+    def _observation_td(self) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+        tensors = self._observation_tensors()
         objects = {"observation": tensors["objects"]}
         for key in ("static", "goal"):
             if key in tensors:

@@ -27,7 +27,6 @@ __all__ = ["REWARD_PER_MEMBER", "ObjectCentricModelEnv"]
 _STATE_ROOTS = ("agent", "objects")
 
 
-
 def _unbatch(spec, batch_dims: int):
     for _ in range(batch_dims):
         spec = spec[0]
