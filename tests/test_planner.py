@@ -570,7 +570,8 @@ def test_compiled_matches_eager():
 
 
 def test_compile_options_reach_torch_compile(monkeypatch):
-    """compile=dict passes its items to torch.compile; the compiled step is the one used."""
+    """compile=dict passes its items to torch.compile (over the static-shape default);
+    the compiled step is the one used."""
     seen, calls = [], []
 
     def fake_compile(fn, **kwargs):
@@ -585,7 +586,7 @@ def test_compile_options_reach_torch_compile(monkeypatch):
     monkeypatch.setattr(torch, "compile", fake_compile)
     tiny = {"planning_horizon": 4, "num_samples": 8, "num_elites": 3, "iterations": 2}
     planner = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile={"mode": "x"})
-    assert planner.compiled and seen == [{"mode": "x"}]
+    assert planner.compiled and seen == [{"dynamic": False, "mode": "x"}]
     eager = ICEMPlanner(FastPointMassEnv(), **tiny, seed=3, compile=False)
     assert len(seen) == 1 and not eager.compiled
     td = start_td()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -21,6 +22,7 @@ __all__ = [
     "add_bias_bmm",
     "ensemble_init_",
     "off_diagonal",
+    "relu_from_output",
 ]
 
 INIT_MODES = ("truncated_normal", "original_untruncated")
@@ -202,6 +204,42 @@ class EnsembleLayerNorm(nn.Module):
         return f"dim={self.dim}, ensemble_size={self.weight.shape[0]}, eps={self.eps}"
 
 
+class _ReLUFromOutput(torch.autograd.Function):
+    """ReLU whose backward reads the saved output, ``grad * sign(relu(x))``."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor], output: torch.Tensor) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (output,) = ctx.saved_tensors
+        return grad * torch.sign(output)
+
+
+def relu_from_output(x: torch.Tensor) -> torch.Tensor:
+    """``relu(x)``, differentiated from its output rather than from a saved mask.
+
+    The same values and gradients as ``torch.relu``. It is what the compiled
+    training step uses: for ``torch.relu`` inductor's CPU backend saves a
+    boolean mask for the backward pass, and its vectorised store of that mask
+    took 5.1 of the 5.8 ms of the first edge kernel of a PLAYGROUND training
+    step here, while the output is saved anyway (the next layer's weight
+    gradient reads it).
+
+    Examples:
+        >>> x = torch.tensor([-1.0, 2.0], requires_grad=True)
+        >>> relu_from_output(x).sum().backward()
+        >>> x.grad
+        tensor([0., 1.])
+    """
+    return _ReLUFromOutput.apply(x)
+
+
 _ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
 
 MemberParams = tuple[
@@ -285,8 +323,12 @@ class EnsembleMLP(nn.Module):
         if len(self.norms):
             x = self.norms[i](x)
             fresh = True
-        if fresh and not torch.is_grad_enabled() and isinstance(self.act, nn.ReLU):
-            return torch.relu_(x)  # x is an intermediate of this MLP: in place is safe
+        if isinstance(self.act, nn.ReLU):
+            if not torch.is_grad_enabled():
+                if fresh:
+                    return torch.relu_(x)  # x is an intermediate of this MLP: in place is safe
+            elif torch.compiler.is_compiling():
+                return relu_from_output(x)
         return self.act(x)
 
     def hidden_from_preactivation(self, pre: torch.Tensor) -> torch.Tensor:

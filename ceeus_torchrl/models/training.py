@@ -15,7 +15,7 @@ one buffer must have the same object count.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +25,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
+from ceeus_torchrl.compile import CompiledOrEager, default_compile_kwargs
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models._base import EnsembleDynamicsNet
 from ceeus_torchrl.models.presets import (
@@ -154,6 +155,42 @@ class TrainResult:
     num_steps: int
 
 
+def member_losses(
+    net: EnsembleDynamicsNet,
+    agent: torch.Tensor,
+    objects: torch.Tensor,
+    static: torch.Tensor | None,
+    action: torch.Tensor,
+    next_agent: torch.Tensor,
+    next_objects: torch.Tensor,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-member normalised MSE ``[E]`` of a member-first batch ``[E, b, ...]``.
+
+    The squared error is averaged over all output dims (agent dims and every
+    object's dynamic dims, equally weighted) and over the batch: a plain mean,
+    or the weighted sum ``sum_b weight[e, b] * error[e, b]`` when ``weight``
+    ``[E, b]`` is given (the compiled training step pads a short last batch
+    with zero-weight rows, so that every step has the same shapes).
+
+    Args:
+        net: the ensemble's tensor-level net.
+        agent, objects, static, action, next_agent, next_objects: the batch
+            (``static`` ``None`` for models without static features).
+        weight: optional per-row weights.
+
+    Returns:
+        The loss of each member.
+    """
+    pg, px = net.predict_normalized_deltas(agent, objects, static, action)
+    tg, tx = net.normalized_targets(agent, objects, next_agent, next_objects)
+    dims = tg.shape[-1] + tx.shape[-2] * tx.shape[-1]
+    se = (pg - tg).square().sum(-1) + (px - tx).square().flatten(-2).sum(-1)
+    if weight is None:
+        return se.mean(dim=-1) / dims
+    return (se * weight).sum(dim=-1) / dims
+
+
 def _net(model: nn.Module) -> EnsembleDynamicsNet:
     net = model.module if isinstance(model, TensorDictModuleBase) else model
     if not isinstance(net, EnsembleDynamicsNet):
@@ -187,6 +224,15 @@ class EnsembleTrainer:
         normalizer_mode: ``"running"`` (exact running statistics; needs an
             append-only buffer) or ``"full_buffer"``.
         seed: seed of the trainer's own shuffling generator.
+        compile: ``torch.compile`` the training step (forward, loss and
+            backward; a dict is passed to ``torch.compile`` over
+            :func:`~ceeus_torchrl.compile.default_compile_kwargs`). ``None``
+            compiles on CUDA only. Compiled, every step has the same shapes
+            (a short last batch is padded with rows of weight 0, which
+            changes no loss or gradient) and Adam runs as one fused kernel;
+            the losses agree with the eager trainer's to float rounding
+            (docs/method.md, "Training"). If compiling fails the trainer
+            warns once and trains eagerly.
 
     The defaults are the GNN's PLAYGROUND settings; :meth:`preset` takes the
     paper's for any model and environment (:func:`training_preset`).
@@ -220,6 +266,7 @@ class EnsembleTrainer:
         adam_eps: float = 1e-4,
         normalizer_mode: str = "running",
         seed: int | None = None,
+        compile: bool | Mapping[str, Any] | None = None,
     ) -> None:
         if normalizer_mode not in NORMALIZER_MODES:
             raise ValueError(
@@ -242,8 +289,25 @@ class EnsembleTrainer:
             "adam_eps": float(adam_eps),
             "normalizer_mode": normalizer_mode,
         }
+        device = self.device
+        if compile is None:
+            compile = device.type == "cuda"
+        self._step: CompiledOrEager | None = None
+        if compile:
+            kwargs = default_compile_kwargs(device)
+            if isinstance(compile, Mapping):
+                kwargs.update(compile)
+            self._step = CompiledOrEager(member_losses, kwargs, owner="EnsembleTrainer")
+        self.compiled = self._step is not None
+        """Whether the training step is compiled."""
         self.optimizer = torch.optim.Adam(
-            self.net.parameters(), lr=lr, eps=adam_eps, weight_decay=weight_decay
+            self.net.parameters(),
+            lr=lr,
+            eps=adam_eps,
+            weight_decay=weight_decay,
+            # One kernel for all parameters (CPU and CUDA); the eager trainer keeps
+            # the reference implementation.
+            fused=True if self.compiled else None,
         )
         self.generator = torch.Generator()
         if seed is None:
@@ -280,22 +344,61 @@ class EnsembleTrainer:
         return cls(model, **{**preset.trainer_kwargs(), **overrides})
 
     @property
+    def step_mode(self) -> str:
+        """How training steps run: ``"compiled"``, ``"eager"`` (not compiled, or
+        compiling failed) or ``"untried"`` (compiled, no step taken yet)."""
+        return "eager" if self._step is None else self._step.state
+
+    @property
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
 
     # --------------------------------------------------------------- losses
-    def _member_losses(self, batch: Transitions) -> torch.Tensor:
-        """Per-member normalised MSE ``[E]`` of a member-first batch ``[E, b, ...]``."""
-        net = self.net
-        pg, px = net.predict_normalized_deltas(
-            batch.agent, batch.objects, batch.static, batch.action
+    def _member_losses(
+        self, batch: Transitions, weight: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-member loss ``[E]`` of a member-first batch (:func:`member_losses`)."""
+        fn = self._step if self._step is not None and weight is not None else member_losses
+        return fn(
+            self.net,
+            batch.agent,
+            batch.objects,
+            batch.static,
+            batch.action,
+            batch.next_agent,
+            batch.next_objects,
+            weight,
         )
-        tg, tx = net.normalized_targets(
-            batch.agent, batch.objects, batch.next_agent, batch.next_objects
-        )
-        dims = tg.shape[-1] + tx.shape[-2] * tx.shape[-1]
-        se = (pg - tg).square().sum(-1) + (px - tx).square().flatten(-2).sum(-1)
-        return se.mean(dim=-1) / dims
+
+    def _epoch_batches(
+        self, n: int
+    ) -> Iterator[tuple[torch.Tensor, torch.Tensor | None]]:
+        """One epoch's ``(indices [E, b], weights [E, b] or None)``, every member shuffled.
+
+        Eager: the batches of ``batch_size`` in a fresh permutation per member,
+        the last one possibly short. Compiled: the same batches, the last one
+        padded to ``batch_size`` with index 0 and weight 0 (static shapes),
+        every row of a batch weighted ``1 / rows`` (the mean of the eager path).
+        """
+        e, bs, device = self.net.ensemble_size, self.batch_size, self.device
+        perms = torch.rand(e, n, generator=self.generator).argsort(dim=1).to(device)
+        if self._step is None:
+            for start in range(0, n, bs):
+                yield perms[:, start : start + bs], None
+            return
+        full = torch.full((e, bs), 1.0 / bs, device=device)
+        for start in range(0, n, bs):
+            rows = min(bs, n - start)
+            idx = perms[:, start : start + rows]
+            if rows == bs:
+                yield idx, full
+                continue
+            pad = bs - rows
+            idx = torch.cat([idx, idx.new_zeros(e, pad)], dim=1)
+            weight = torch.cat(
+                [full.new_full((e, rows), 1.0 / rows), full.new_zeros(e, pad)], dim=1
+            )
+            yield idx, weight
 
     @torch.no_grad()
     def evaluate(
@@ -386,35 +489,30 @@ class EnsembleTrainer:
             )
         held = None if held_out is None else self._read(held_out)
         epochs = self.epochs if epochs is None else int(epochs)
-        e, n, bs = self.net.ensemble_size, len(trans), self.batch_size
+        e, n = self.net.ensemble_size, len(trans)
         self.net.train()
-        per_epoch = torch.zeros(epochs, e)
         held_per_epoch = (
             torch.zeros(epochs, e)
             if (held is not None and held_out_every_epoch)
             else None
         )
         steps = 0
+        # Epoch means stay on the device until the end: no host sync per epoch.
+        epoch_means = torch.zeros(epochs, e, device=self.device)
         for epoch in range(epochs):
-            perms = (
-                torch.rand(e, n, generator=self.generator)
-                .argsort(dim=1)
-                .to(self.device)
-            )
-            acc = torch.zeros(e, device=self.device)
             count = 0
-            for start in range(0, n, bs):
-                batch = trans.index(perms[:, start : start + bs])
-                losses = self._member_losses(batch)
+            for idx, weight in self._epoch_batches(n):
+                losses = self._member_losses(trans.index(idx), weight)
                 self.optimizer.zero_grad(set_to_none=True)
                 losses.sum().backward()
                 self.optimizer.step()
-                acc += losses.detach()
+                epoch_means[epoch] += losses.detach()
                 count += 1
                 steps += 1
-            per_epoch[epoch] = (acc / max(count, 1)).cpu()
+            epoch_means[epoch] /= max(count, 1)
             if held_per_epoch is not None:
                 held_per_epoch[epoch] = self.evaluate(held).cpu()
+        per_epoch = epoch_means.cpu()
         self.total_steps += steps
         held_loss = None
         if held is not None:
@@ -446,6 +544,8 @@ class EnsembleTrainer:
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned."""
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the saved state's trainer may differ
+            group["fused"], group["foreach"] = (True, None) if self.compiled else (None, None)
         self.generator.set_state(state["generator"])
         self.seen = int(state["seen"])
         self.total_steps = int(state.get("total_steps", 0))

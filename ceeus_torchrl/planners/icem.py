@@ -17,7 +17,7 @@ import logging
 import math
 import warnings
 from collections.abc import Callable, Mapping
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -25,6 +25,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
+from ceeus_torchrl.compile import CompiledOrEager, default_compile_kwargs
 from ceeus_torchrl.keys import REWARD_PER_MEMBER
 from ceeus_torchrl.planners.colored_noise import colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
@@ -38,39 +39,6 @@ logger = logging.getLogger(__name__)
 _RESET_KEYS: tuple[NestedKey, ...] = ("is_init", "_reset", "reset", "done")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 """``matmul_dtype`` names and the GEMM dtype each selects (``None``: the model's own)."""
-
-
-class _CompiledOrEager:
-    """``torch.compile(fn)``, falling back to ``fn`` for good if compiling fails.
-
-    An exception at the first call (e.g. no working C++ compiler for inductor)
-    is reported once as a ``RuntimeWarning`` and the call is run eagerly, which
-    re-raises errors that come from the inputs rather than from the compiler.
-    """
-
-    def __init__(self, fn: Callable[..., Any], kwargs: Mapping[str, Any]) -> None:
-        self._eager = fn
-        self._compiled = torch.compile(fn, **kwargs)
-        self._state: Literal["untried", "compiled", "eager"] = "untried"
-
-    def __call__(self, *args: Any) -> Any:
-        if self._state == "eager":
-            return self._eager(*args)
-        if self._state == "compiled":
-            return self._compiled(*args)
-        try:
-            out = self._compiled(*args)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back
-            warnings.warn(
-                f"ICEMPlanner: torch.compile failed, planning eagerly instead "
-                f"({type(exc).__name__}: {str(exc)[:300]})",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            self._state = "eager"
-            return self._eager(*args)
-        self._state = "compiled"
-        return out
 
 
 class _ActionSequence:
@@ -114,7 +82,9 @@ class ICEMPlanner(MPCPlannerBase):
             global generator (so ``torch.manual_seed`` makes it reproducible).
         compile: ``torch.compile`` one imagined step of an
             :class:`ImaginationEnv` (a dict is passed to
-            ``torch.compile`` as keyword arguments). ``None`` compiles on CUDA
+            ``torch.compile`` as keyword arguments, over
+            :func:`~ceeus_torchrl.compile.default_compile_kwargs`: static
+            shapes, and CUDA graphs on CUDA). ``None`` compiles on CUDA
             only; on CPU the first call compiles for 20-30 s and later calls
             run about twice as fast (``benchmarks/bench_planner.py``). If
             compiling fails the planner warns once and plans eagerly.
@@ -210,8 +180,10 @@ class ICEMPlanner(MPCPlannerBase):
             )
         self._step: Callable | None = None
         if compile:
-            kwargs = dict(compile) if isinstance(compile, Mapping) else {}
-            self._step = _CompiledOrEager(env.imagine_step, kwargs)
+            kwargs = default_compile_kwargs(self._device)
+            if isinstance(compile, Mapping):
+                kwargs.update(compile)
+            self._step = CompiledOrEager(env.imagine_step, kwargs, owner="ICEMPlanner")
         self.compiled = self._step is not None
         """Whether the imagined step is compiled."""
 
