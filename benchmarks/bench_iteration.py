@@ -13,12 +13,18 @@ This script measures, in one process,
 * training: gradient steps on real transitions, eager (the trainer before the
   compiled step) and compiled (``model.train.compile=true``);
 
-and scales them to whole runs. It prints the projection of the baseline
-(``K = 1``, eager training: the recipe as it was) and of the chosen
+and scales them to whole runs. With ``--workers W`` (``collector=multisync``
+with W workers) the planning calls are timed while W - 1 other processes run
+the same planning loop, so the shared cores and memory are paid for, and
+collection is divided among the W workers; training then runs alone in the
+main process with ``--train-threads`` threads (the workers wait for the new
+weights). It prints the projection of the baseline (``K = 1``, one process,
+eager training at one thread: the recipe as it was) and of the chosen
 configuration, part by part, and their ratio.
 
     python benchmarks/bench_iteration.py --env playground --threads 1 --num-envs 10
     python benchmarks/bench_iteration.py --env construction --num-envs 10 --calls 6
+    python benchmarks/bench_iteration.py --env playground --workers 2 --train-threads 2
     python benchmarks/bench_iteration.py --env construction --device cuda --num-envs 10
 """
 
@@ -28,7 +34,10 @@ import argparse
 import copy
 import math
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 from _common import set_threads, sync
@@ -97,6 +106,37 @@ def training_step(trainer: EnsembleTrainer, data: TensorDictBase, rounds: int) -
     return statistics.median(times)
 
 
+def spin_planning(env: str, num_envs: int) -> None:
+    """Plan in a loop until killed: the load of one more collection worker."""
+    set_threads(1)
+    envs = make_envs(env, num_envs, torch.device("cpu"))
+    model = GNNEnsemble.preset(env)
+    model_env = ObjectCentricModelEnv.from_env(
+        envs[0], WorldModelWrapper(model, EnsembleDisagreementReward())
+    )
+    planner = ICEMPlanner(model_env, get_task(env, "free_play").planner_config(), seed=1,
+                          compile=True)
+    control_loop(envs, planner, 1, torch.device("cpu"))  # compiles
+    print("planning", flush=True)
+    while True:
+        control_loop(envs, planner, 1, torch.device("cpu"))
+
+
+def start_workers(env: str, num_envs: int, count: int) -> list[subprocess.Popen]:
+    """``count`` processes running :func:`spin_planning`, once they are planning."""
+    workers = [
+        subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--env", env, "--num-envs",
+             str(num_envs), "--spin"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )
+        for _ in range(count)
+    ]
+    for worker in workers:  # each prints a line when its planner has compiled
+        worker.stdout.readline()
+    return workers
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", choices=sorted(ITERATIONS), default="playground")
@@ -105,8 +145,17 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=10, help="planning calls to time")
     parser.add_argument("--rounds", type=int, default=3, help="training epochs to time")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="W: collection processes (timed with W - 1 others planning)")
+    parser.add_argument("--train-threads", type=int, default=None,
+                        help="threads of the training phase (default: --threads)")
+    parser.add_argument("--spin", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.spin:
+        spin_planning(args.env, args.num_envs)
+        return
     threads = set_threads(args.threads)
+    train_threads = args.train_threads or threads
     device = torch.device(args.device)
     preset = training_preset(args.env, "gnn")
     model = GNNEnsemble.preset(args.env).to(device)
@@ -123,10 +172,22 @@ def main() -> None:
         envs = make_envs(args.env, k, device)
         plan[k], sim[k], new = control_loop(envs, planner_for(envs), args.calls, device)
         transitions.extend(new)
+    if args.workers > 1:
+        others = start_workers(args.env, args.num_envs, args.workers - 1)
+        try:
+            envs = make_envs(args.env, args.num_envs, device)
+            plan["W"], sim["W"], _ = control_loop(envs, planner_for(envs), args.calls, device)
+        finally:
+            for worker in others:
+                worker.kill()
+                worker.wait()
+    else:
+        plan["W"], sim["W"] = plan[args.num_envs], sim[args.num_envs]
     data = torch.stack(transitions)
     data = data[torch.arange(STEPS_PER_ITERATION) % len(data)]
     train = {}
-    for compiled in (False, True):
+    for compiled, n_threads in ((False, threads), (True, train_threads)):
+        set_threads(n_threads)
         trainer = EnsembleTrainer.preset(copy.deepcopy(model), args.env, epochs=1, seed=0,
                                          compile=compiled)
         train[compiled] = training_step(trainer, data, args.rounds)
@@ -134,14 +195,17 @@ def main() -> None:
     iterations, steps = ITERATIONS[args.env], total_gradient_steps(args.env)
     env_steps = iterations * STEPS_PER_ITERATION
 
-    def hours(k: int, compiled: bool) -> dict[str, float]:
-        return {
-            "planning": env_steps * plan[k] / k / 3600,
-            "simulation": env_steps * sim[k] / 3600,
-            "training": steps * train[compiled] / 3600,
-        }
-
-    base, new = hours(1, False), hours(args.num_envs, True)
+    base = {
+        "planning": env_steps * plan[1] / 3600,
+        "simulation": env_steps * sim[1] / 3600,
+        "training": steps * train[False] / 3600,
+    }
+    per_worker = env_steps / args.workers
+    new = {
+        "planning": per_worker * plan["W"] / args.num_envs / 3600,
+        "simulation": per_worker * sim["W"] / 3600,
+        "training": steps * train[True] / 3600,
+    }
     print(f"CEE-US free play, {args.env}, paper settings ({iterations} iterations of "
           f"{STEPS_PER_ITERATION} steps, {steps / 1e6:.1f} M gradient steps of batch "
           f"{preset.batch_size} x {model.ensemble_size}); device {device}, torch threads "
@@ -149,12 +213,15 @@ def main() -> None:
     for k in sorted(plan):
         print(f"  planning call, K = {k:2d} envs: {plan[k] * 1e3:8.1f} ms "
               f"= {plan[k] / k * 1e3:7.1f} ms per env step")
+    if args.workers > 1:
+        print(f"  planning call, K = {args.num_envs:2d} envs, next to {args.workers - 1} "
+              f"planning process(es): {plan['W'] * 1e3:8.1f} ms")
     print(f"  simulator step (env.step):  {sim[1] * 1e3:8.2f} ms")
-    print(f"  gradient step, eager:       {train[False] * 1e3:8.2f} ms")
-    print(f"  gradient step, compiled:    {train[True] * 1e3:8.2f} ms "
+    print(f"  gradient step, eager, {threads} thread(s):    {train[False] * 1e3:8.2f} ms")
+    print(f"  gradient step, compiled, {train_threads} thread(s): {train[True] * 1e3:8.2f} ms "
           f"({train[False] / train[True]:.2f}x)")
-    print(f"  projected hours    baseline (K=1, eager training)   now (K={args.num_envs}, "
-          "compiled training)")
+    print(f"  projected hours    baseline (K=1, 1 process, eager)   now (K={args.num_envs}, "
+          f"{args.workers} worker(s), compiled training)")
     for part in ("planning", "simulation", "training"):
         print(f"    {part:<12} {base[part]:12.1f} {new[part]:28.1f}")
     total_base, total_new = sum(base.values()), sum(new.values())

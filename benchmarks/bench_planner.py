@@ -2,7 +2,7 @@
 
 Run ``python benchmarks/bench_planner.py`` (options: ``--threads``,
 ``--repeats``, ``--settings construction playground``, ``--no-compile``,
-``--json PATH``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
+``--json PATH``, and the studies ``--num-envs K ...``, ``--threads-study``). For each setting (CONSTRUCTION: P 128, H 30, 3 iterations,
 E 5, 4 blocks, GNN width 128; PLAYGROUND: same with 4 objects, width 64 and
 static features) it builds one :class:`~ceeus_torchrl.envs.ObjectCentricModelEnv`
 over a :class:`~ceeus_torchrl.models.GNNEnsemble` with the ensemble
@@ -30,6 +30,17 @@ prints the ratios of the fastest float32 iCEM against ``torchrl CEMPlanner``
 bfloat16, and the matmul FLOP/s achieved by each planner (FLOPs counted with
 ``torch.utils.flop_counter`` on one call) as a fraction of the measured fp32
 ``torch.mm`` peak at the same thread count (target >= 50 %).
+
+Two studies replace the comparison when asked for:
+
+* ``--num-envs 1 2 5 10``: the cost of one batched planning call for K envs
+  (the free-play recipe's ``env.num_envs``; ``--no-compile`` for eager),
+  per call and per env-step (per call / K), for each K, interleaved
+  round-robin in the same process, with the ratio of the per-env-step costs
+  of the smallest and the largest K.
+* ``--threads-study``: one planning call (eager) at 1 and at 2 torch
+  threads, alone and with a competing busy process (a subprocess spinning a
+  1-thread matmul loop), medians and ratios.
 
 Whether bfloat16 keeps the plans: from ``--agreement-states`` random states,
 the float32 and bfloat16 planners plan with the same seed, and a second
@@ -404,6 +415,121 @@ def _print(result: dict[str, Any]) -> None:
         )
 
 
+def _setting_planner_parts(name: str, seed: int = 0) -> tuple[ObjectCentricModelEnv, Any, dict]:
+    setting = SETTINGS[name]
+    torch.manual_seed(seed)
+    model = GNNEnsemble(**setting["dims"], hidden=setting["hidden"], ensemble_size=ENSEMBLE)
+    model.eval()
+    config = get_task(setting["env"], "free_play").planner_config(**BUDGET)
+    return _model_env(model, setting), config, setting
+
+
+def bench_num_envs(
+    name: str, counts: list[int], repeats: int, use_compile: bool, seed: int = 0
+) -> dict[str, Any]:
+    """ms per batched planning call and per env-step for each K in ``counts`` (module doc)."""
+    env, config, setting = _setting_planner_parts(name, seed)
+    planners, states, first = {}, {}, {}
+    for k in counts:
+        planners[k] = ICEMPlanner(env, config, seed=seed, compile=use_compile)
+        torch.manual_seed(seed + k)
+        states[k] = _state_spec(setting).rand((k,))
+        t0 = time.perf_counter()
+        planners[k](states[k].clone())  # warm-up (and compile for this batch shape)
+        first[k] = time.perf_counter() - t0
+    times: dict[int, list[float]] = {k: [] for k in counts}
+    order, rng = list(counts), random.Random(seed)
+    for _ in range(repeats):
+        rng.shuffle(order)
+        for k in order:
+            t0 = time.perf_counter()
+            planners[k](states[k].clone())
+            times[k].append(time.perf_counter() - t0)
+    call = {k: statistics.median(v) for k, v in times.items()}
+    per_env = {k: call[k] / k for k in counts}
+    lo, hi = min(counts), max(counts)
+    return {
+        "setting": name, "threads": torch.get_num_threads(), "repeats": repeats,
+        "compiled": use_compile, "median_call_s": call, "median_env_step_s": per_env,
+        "first_call_s": first, f"ratio_env_step_K{lo}_over_K{hi}": per_env[lo] / per_env[hi],
+    }
+
+
+def _print_num_envs(result: dict[str, Any]) -> None:
+    mode = "compiled" if result["compiled"] else "eager"
+    print(f"\n== {result['setting']}: batched planning for K envs ({mode}, P {BUDGET['num_samples']}, "
+          f"H {BUDGET['planning_horizon']}, {BUDGET['iterations']} iterations, E {ENSEMBLE}); "
+          f"{result['threads']} thread(s), {result['repeats']} repeats")
+    print(f"{'K':>4}{'ms per call':>14}{'ms per env-step':>18}{'first ms':>11}")
+    for k, call in result["median_call_s"].items():
+        print(f"{k:>4}{call * 1e3:>14.1f}{result['median_env_step_s'][k] * 1e3:>18.1f}"
+              f"{result['first_call_s'][k] * 1e3:>11.1f}")
+    for key, value in result.items():
+        if key.startswith("ratio_env_step"):
+            lo, hi = key.removeprefix("ratio_env_step_").split("_over_")
+            print(f"per-env-step cost {lo} / {hi}: {value:.2f}x (issue target in PLAYGROUND: >= 1.5x)")
+
+
+_BUSY = (
+    "import torch\n"
+    "torch.set_num_threads(1)\n"
+    "a = torch.randn(512, 512)\n"
+    "while True:\n"
+    "    a = torch.tanh(a @ a)\n"
+)
+
+
+def bench_threads(name: str, repeats: int, seed: int = 0) -> dict[str, Any]:
+    """One eager planning call at 1 and 2 threads, alone and next to a busy process."""
+    import subprocess
+
+    env, config, setting = _setting_planner_parts(name, seed)
+    planner = ICEMPlanner(env, config, seed=seed, compile=False)
+    state = _state_spec(setting).rand()
+    planner(state.clone())
+    previous = torch.get_num_threads()
+    times: dict[str, list[float]] = {}
+
+    def sample(label: str, threads: int) -> None:
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        planner(state.clone())
+        times.setdefault(label, []).append(time.perf_counter() - t0)
+
+    for load in ("alone", "busy"):
+        busy = None
+        if load == "busy":
+            busy = subprocess.Popen([sys.executable, "-c", _BUSY])
+            time.sleep(1.0)  # let it spin up
+        try:
+            for _ in range(repeats):
+                for threads in (1, 2):
+                    sample(f"{threads} thread(s), {load}", threads)
+        finally:
+            if busy is not None:
+                busy.kill()
+                busy.wait()
+    torch.set_num_threads(previous)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "setting": name, "repeats": repeats, "median_s": med,
+        "ratio_2_over_1_alone": med["2 thread(s), alone"] / med["1 thread(s), alone"],
+        "ratio_2_over_1_busy": med["2 thread(s), busy"] / med["1 thread(s), busy"],
+        "ratio_busy_over_alone_1": med["1 thread(s), busy"] / med["1 thread(s), alone"],
+        "ratio_busy_over_alone_2": med["2 thread(s), busy"] / med["2 thread(s), alone"],
+    }
+
+
+def _print_threads(result: dict[str, Any]) -> None:
+    print(f"\n== {result['setting']}: one eager planning call by thread count and load "
+          f"({result['repeats']} repeats, a busy process = one 1-thread matmul loop)")
+    for label, med in result["median_s"].items():
+        print(f"  {label:<22}{med * 1e3:>10.1f} ms")
+    for key in ("ratio_2_over_1_alone", "ratio_2_over_1_busy", "ratio_busy_over_alone_1",
+                "ratio_busy_over_alone_2"):
+        print(f"  {key:<26}{result[key]:>8.2f}x")
+
+
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -428,10 +554,30 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument(
         "--json", type=Path, default=None, help="also write the results here"
     )
+    parser.add_argument(
+        "--num-envs", type=int, nargs="+", default=None, metavar="K",
+        help="study: batched planning calls for these env counts (e.g. 1 2 5 10)",
+    )
+    parser.add_argument(
+        "--threads-study", action="store_true",
+        help="study: 1 vs 2 threads, alone and next to a busy process",
+    )
     args = parser.parse_args(argv)
     set_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     results = []
+    if args.num_envs or args.threads_study:
+        for name in args.settings:
+            if args.num_envs:
+                results.append(bench_num_envs(name, sorted(set(args.num_envs)), args.repeats,
+                                              not args.no_compile))
+                _print_num_envs(results[-1])
+            if args.threads_study:
+                results.append(bench_threads(name, args.repeats))
+                _print_threads(results[-1])
+        if args.json is not None:
+            args.json.write_text(json.dumps(results, indent=2, default=str))
+        return results
     for name in args.settings:
         result = bench_setting(
             name,

@@ -76,15 +76,26 @@ class PlannerSection(ICEMConfig):
 
 @dataclass
 class EnvSection:
-    """The free-play env and loop sizes (Table S1); the options come from the registry."""
+    """The free-play env and loop sizes (Table S1); the options come from the registry.
+
+    ``num_envs`` (K) envs step side by side in one batched TorchRL env
+    (``SerialEnv``) and the planner plans for all K in ONE batched iCEM call
+    per step; each env has its own seed and its own planner generator, and
+    every episode is full length, so the data are those of K sequential
+    episodes. The default 1 is the paper's protocol (one episode at a time).
+    ``episodes_per_iteration`` must be a multiple of K.
+    """
 
     name: str = MISSING
     episode_length: int = MISSING
     episodes_per_iteration: int = MISSING
     iterations: int = MISSING
+    num_envs: int = 1
 
     def __post_init__(self) -> None:
-        _at_least(self, 1, "episode_length", "episodes_per_iteration", "iterations")
+        _at_least(self, 1, "episode_length", "episodes_per_iteration", "iterations", "num_envs")
+        _require(self, self.episodes_per_iteration % self.num_envs == 0, "num_envs",
+                 f"a divisor of episodes_per_iteration ({self.episodes_per_iteration})")
 
     def env_kwargs(self) -> dict[str, Any]:
         """The env constructor's object arguments."""
@@ -133,6 +144,9 @@ class TrainSection:
     epochs: int = MISSING
     normalizer_mode: str = MISSING  # running | full_buffer
     adam_eps: float = MISSING
+    compile: bool = True
+    """torch.compile the training step (same losses; ~1.5-2x faster on a CPU after a
+    10-60 s compile in the first training call, CUDA graphs on a GPU)."""
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "batch_size", "epochs")
@@ -201,13 +215,66 @@ class WandbSection:
         _one_of(self, "mode", ("online", "offline", "disabled"))
 
 
+COLLECTORS = ("single", "multisync", "ray")
+"""The ``collector`` options: this process, local worker processes, Ray actors."""
+
+
+@dataclass
+class CollectorSection:
+    """Who collects the free-play episodes (``collector=single|multisync|ray``).
+
+    ``single``: TorchRL's ``Collector`` in the recipe's process (the default;
+    exact resume). ``multisync``: TorchRL's ``MultiSyncCollector``,
+    ``workers`` local processes. ``ray``: TorchRL's ``RayCollector``,
+    ``workers`` Ray actors (``ray`` section; ``pip install -e ".[distributed]"``).
+    Every worker plans a batch of ``env.num_envs`` envs with its own env and
+    planner seeds and receives the ensemble's weights and normalisers after
+    every training phase. Each worker runs ``worker_threads`` torch threads
+    (default 1: workers share the cores, one thread each is never slower
+    under load than more).
+    """
+
+    name: str = "single"
+    workers: int = 1
+    worker_threads: int = 1
+
+    def __post_init__(self) -> None:
+        _one_of(self, "name", COLLECTORS)
+        _at_least(self, 1, "workers", "worker_threads")
+        if self.name == "single":
+            _require(self, self.workers == 1, "workers",
+                     "1 with collector=single (collector=multisync or ray scales out)")
+
+
+@dataclass
+class RaySection:
+    """The Ray cluster of ``collector=ray``."""
+
+    address: str | None = None
+    """``None``: start a local Ray on 127.0.0.1 (no dashboard, no usage stats);
+    else an existing cluster: ``auto`` (the one ``ray start`` runs on this
+    machine) or ``HEAD_IP:6379``."""
+
+    def __post_init__(self) -> None:
+        if self.address is not None:
+            _require(self, bool(self.address.strip()), "address",
+                     "'auto', 'HOST:PORT' or null (a local cluster)")
+
+
 @dataclass
 class RecipeConfig:
-    """What both recipes share."""
+    """What both recipes share.
+
+    ``num_threads``: torch's CPU threads in the recipe's process. The default
+    1 is deliberate: torch's own default (every core) measured up to 28x
+    slower planning when another process loads the cores
+    (``benchmarks/bench_planner.py --threads-study``), and one thread is
+    never much slower; ``null`` keeps torch's default.
+    """
 
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
-    num_threads: int | None = None  # torch CPU threads; None keeps torch's default
+    num_threads: int | None = 1  # torch CPU threads (null: torch's default, every core)
     video: bool = False
     video_steps: int = 100
     planner: PlannerSection = field(default_factory=PlannerSection)
@@ -240,6 +307,8 @@ class FreePlayConfig(RecipeConfig):
     heldout_episodes: int = 50  # held-out model-test episodes, collected once (the original: 50)
     heldout_seed: int = 10  # env seed of the held-out set (the original's)
     intrinsic_reward: IntrinsicRewardSection = field(default_factory=IntrinsicRewardSection)
+    collector: CollectorSection = field(default_factory=CollectorSection)
+    ray: RaySection = field(default_factory=RaySection)
     output_dir: str = "runs/cee_us/${env.name}_${model.name}_${now:%Y%m%d-%H%M%S}"
 
     def __post_init__(self) -> None:
@@ -250,6 +319,19 @@ class FreePlayConfig(RecipeConfig):
         _one_of(self, "wall_check", ("position", "original"))
         _at_least(self, 1, "checkpoint_every", "plot_every")
         _at_least(self, 0, "heldout_episodes", "heldout_seed")
+        # Every worker collects the same whole number of batches of num_envs episodes.
+        batches = self.env.episodes_per_iteration // self.env.num_envs
+        if batches % self.collector.workers:
+            raise ValueError(
+                f"FreePlayConfig.collector.workers must divide env.episodes_per_iteration / "
+                f"env.num_envs ({self.env.episodes_per_iteration} / {self.env.num_envs} = "
+                f"{batches}), got {self.collector.workers}"
+            )
+
+    @property
+    def envs_per_iteration(self) -> int:
+        """All envs that collect at once: ``collector.workers * env.num_envs``."""
+        return self.collector.workers * self.env.num_envs
 
 
 @dataclass
@@ -367,9 +449,12 @@ def _defaults(cls: type) -> dict[str, Any]:
 
 
 def register_free_play() -> None:
-    """Store ``cee_us.py``'s schema and its ``env``, ``model`` and ``model_preset`` options."""
+    """Store ``cee_us.py``'s schema and its ``env``, ``model``, ``model_preset`` and ``collector`` options."""
     cs = ConfigStore.instance()
     cs.store(name="cee_us_schema", node=schema(FreePlayConfig))
+    for name in COLLECTORS:  # scaled-out collectors start with two workers
+        cs.store(group="collector", name=name,
+                 node=_node(CollectorSection, name=name, workers=1 if name == "single" else 2))
     for env, section in ENV_SECTIONS.items():
         task: FreePlayTask = get_task(env, "free_play")
         n = task.num_objects
@@ -448,8 +533,13 @@ def _describe(cfg: DictConfig, err: Exception) -> str:
         try:
             OmegaConf.to_object(node)
         except ValueError:
-            # The field is the first of the section's keys that the message names.
-            named = [w for w in re.findall(r"\w+", message) if w in node]
+            # The field is the key path the message names after the section's class
+            # (``FreePlayConfig.collector.workers``), else the first of its keys it names.
+            prefix = f"{OmegaConf.get_type(node).__name__}."
+            named = [w.removeprefix(prefix) for w in re.findall(r"[\w.]+", message)
+                     if w.startswith(prefix)
+                     and OmegaConf.select(node, w.removeprefix(prefix), default=None) is not None]
+            named += [w for w in re.findall(r"\w+", message) if w in node]
             key = path + named[0] if named else path.rstrip(".")
             return f"{key}: {message}" if key else message
     return message

@@ -7,13 +7,16 @@ from __future__ import annotations
 
 import ctypes.util
 import dataclasses
+import functools
+import hashlib
 import math
 import os
 import shutil
 import time
+import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -26,10 +29,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tensordict import TensorDict, TensorDictBase  # noqa: E402
+from tensordict.nn import TensorDictModuleBase  # noqa: E402
 
 from ceeus_torchrl.tasks import get_task  # noqa: E402
 
 if TYPE_CHECKING:
+    from torchrl.collectors import BaseCollector
     from torchrl.envs import EnvBase, TransformedEnv
 
     from ceeus_torchrl.models import EnsembleTrainer, EnsembleWorldModel
@@ -174,12 +180,28 @@ def make_disagreement_reward(section: configs.IntrinsicRewardSection,
     """The intrinsic reward; normalised units read the model's target normaliser scales."""
     from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
-    scales = {}
-    if section.space == "normalized":
-        # The model's output (delta) normaliser scales, updated in place by training.
-        scales = {"agent_scale": model.module.agent_delta_norm.scale,
-                  "object_scale": model.module.object_delta_norm.scale}
+    # The model's output (delta) normaliser scales, updated in place by training.
+    scales = _normaliser_scales(model) if section.space == "normalized" else {}
     return EnsembleDisagreementReward(section.disagreement, section.space, **scales)
+
+
+def _normaliser_scales(model: EnsembleWorldModel) -> dict[str, torch.Tensor]:
+    return {"agent_scale": model.module.agent_delta_norm.scale,
+            "object_scale": model.module.object_delta_norm.scale}
+
+
+def bind_reward_scales(reward: torch.nn.Module, model: EnsembleWorldModel) -> None:
+    """Point a ``space="normalized"`` disagreement reward at the model's normaliser scales.
+
+    The reward holds the scale TENSORS (plain attributes, not buffers). Training
+    updates them in place, but a weight sync that swaps a module's buffers for
+    new tensors (TorchRL's first sync of a worker, ``TensorDict.to_module``)
+    leaves the reward with the old ones; rebinding before every planning call
+    keeps it on the scales the model holds now. A no-op for raw units.
+    """
+    if getattr(reward, "space", None) == "normalized":
+        for name, scale in _normaliser_scales(model).items():
+            setattr(reward.module, name, scale)
 
 
 def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
@@ -188,6 +210,273 @@ def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
     from ceeus_torchrl.models import EnsembleTrainer
 
     return EnsembleTrainer(model, **dataclasses.asdict(train), seed=seed)
+
+
+# ----------------------------------------------------------------- collection
+RECIPES_DIR = Path(__file__).resolve().parent
+DISTRIBUTED_INSTALL = 'pip install -e ".[distributed]"'
+
+
+def make_collection_env(env: str, *, device: torch.device | str, seed: int, num_envs: int,
+                        max_episode_steps: int, **env_kwargs) -> TransformedEnv:
+    """``num_envs`` free-play envs of ``env`` that step together, with ``InitTracker``.
+
+    One env is :func:`make_env`'s (batch ``[]``); more are a TorchRL
+    ``SerialEnv`` (batch ``[num_envs]``) seeded the TorchRL way,
+    ``SerialEnv.set_seed(seed)``: env 0 gets ``seed``, each next env the seed
+    its predecessor's ``set_seed`` returns (:func:`env_seeds`), so the envs
+    are distinct, independent and deterministic, and env 0 is the one-env run's.
+    """
+    from torchrl.envs import InitTracker, SerialEnv, TransformedEnv
+
+    if num_envs == 1:
+        return make_env(env, "free_play", device=device, seed=seed,
+                        max_episode_steps=max_episode_steps, **env_kwargs)
+    factory = functools.partial(_free_play_env, env, torch.device(device), max_episode_steps,
+                                env_kwargs)
+    batched = SerialEnv(num_envs, factory)
+    batched.set_seed(seed)
+    return TransformedEnv(batched, InitTracker())
+
+
+def _free_play_env(env: str, device: torch.device, max_episode_steps: int,
+                   env_kwargs: Mapping) -> EnvBase:
+    # Unseeded: SerialEnv.set_seed seeds it (a picklable factory, not a lambda).
+    return make_env(env, "free_play", device=device, seed=None,
+                    max_episode_steps=max_episode_steps, **env_kwargs).base_env
+
+
+def base_envs(env: EnvBase) -> list:
+    """The MuJoCo envs inside a collection env (one, or a ``SerialEnv``'s, in order)."""
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, SerialEnv):
+        if base.is_closed:
+            base.start()
+        return list(base._envs)
+    return [base]
+
+
+def env_seeds(env: EnvBase, seed: int, count: int) -> list[int]:
+    """The seeds of ``count`` envs seeded together from ``seed``, as ``SerialEnv.set_seed`` gives them.
+
+    ``seed``, then for each next env what ``EnvBase.set_seed`` of its
+    predecessor's seed returns (TorchRL's chain). Computed with ``env``
+    (a free-play env), whose generator is left as it was.
+    """
+    base = base_envs(env)[0]
+    state = base.rng_state()
+    seeds = [int(seed)]
+    for _ in range(count - 1):
+        seeds.append(int(base.set_seed(seeds[-1])))
+    base.set_rng_state(state)
+    return seeds
+
+
+def stream_seed(seed: int, start_iteration: int) -> int:
+    """The seed of the env and planner streams of a run segment that starts at ``start_iteration``.
+
+    ``seed`` for a new run. A resumed run whose streams were not saved (a
+    scaled-out collector's live in its workers) starts new streams from
+    ``(seed, start_iteration)`` rather than replaying iteration 0's episodes.
+
+    Examples:
+        >>> stream_seed(3, 0), stream_seed(3, 5) == stream_seed(3, 5) != stream_seed(3, 6)
+        (3, True)
+    """
+    if start_iteration == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed), int(start_iteration)]).generate_state(1)[0])
+
+
+@dataclasses.dataclass
+class WorkerSpec:
+    """What one collection worker builds its envs and planner from (picklable).
+
+    The worker steps ``num_envs`` envs (:func:`make_collection_env` seeded
+    ``env_seed``) and plans for them in one batched call; env ``i`` of its
+    batch draws from the planner generator seeded ``planner_seed + i``.
+    """
+
+    env: str
+    env_kwargs: dict
+    episode_length: int
+    num_envs: int
+    env_seed: int
+    planner_seed: int
+    threads: int
+    device: str
+    model: Any = None  # configs.ModelSection; None: policy=random
+    planner: Any = None  # configs.PlannerSection
+    intrinsic_reward: Any = None  # configs.IntrinsicRewardSection
+    weights: dict | None = None  # the model's state_dict when the collector starts
+
+
+def worker_env(spec: WorkerSpec) -> EnvBase:
+    """A worker's collection env (TorchRL calls it in the worker, which it sets to ``spec.threads``)."""
+    torch.set_num_threads(spec.threads)
+    return make_collection_env(spec.env, device=spec.device, seed=spec.env_seed,
+                               num_envs=spec.num_envs, max_episode_steps=spec.episode_length,
+                               **spec.env_kwargs)
+
+
+def worker_policy(spec: WorkerSpec) -> PlanningPolicy:
+    """A worker's planner over its own copy of the world model, with ``spec.weights``."""
+    torch.set_num_threads(spec.threads)
+    probe = make_env(spec.env, "free_play", device=spec.device, seed=0,
+                     max_episode_steps=spec.episode_length, **spec.env_kwargs)
+    model = make_world_model(spec.model, probe).to(spec.device)
+    model.load_state_dict(spec.weights)
+    reward = make_disagreement_reward(spec.intrinsic_reward, model)
+    planner = make_planner(spec.planner.icem(), probe, model, reward, seed=spec.planner_seed,
+                           compile=spec.planner.compile, matmul_dtype=spec.planner.matmul_dtype)
+    probe.close()
+    return PlanningPolicy(planner, model, reward)
+
+
+def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, model: EnsembleWorldModel | None,
+                 *, seed: int, device: torch.device) -> list[WorkerSpec]:
+    """One :class:`WorkerSpec` per worker: distinct, deterministic env and planner seeds.
+
+    The run's ``W * K`` envs are numbered ``j = w * K + i`` (worker ``w``,
+    env ``i`` of its batch): env ``j`` is seeded with the ``j``-th seed of
+    TorchRL's chain from ``seed`` (:func:`env_seeds`) and plans with the
+    generator seeded ``seed + j``, as one ``SerialEnv`` of all ``W * K``
+    envs and one planner over them would.
+    """
+    k, workers = cfg.env.num_envs, cfg.collector.workers
+    seeds = env_seeds(probe, seed, workers * k)
+    weights = None if model is None else {n: t.detach().cpu().clone()
+                                          for n, t in model.state_dict().items()}
+    icem = cfg.policy == "icem"
+    return [WorkerSpec(
+        env=cfg.env.name, env_kwargs=cfg.env.env_kwargs(), episode_length=cfg.env.episode_length,
+        num_envs=k, env_seed=seeds[w * k], planner_seed=seed + w * k,
+        threads=cfg.collector.worker_threads, device=str(device),
+        model=cfg.model if icem else None, planner=cfg.planner if icem else None,
+        intrinsic_reward=cfg.intrinsic_reward if icem else None,
+        weights=weights if icem else None,
+    ) for w in range(workers)]
+
+
+def require_ray(what: str = "collector=ray") -> None:
+    """Fail at start-up, in one line, when Ray is not installed."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError(f"{what} needs Ray, an optional extra: {DISTRIBUTED_INSTALL}") from None
+
+
+def ray_init_config(section: configs.RaySection, cpus: int, threads: int) -> dict[str, Any]:
+    """``ray.init`` arguments: a local cluster on 127.0.0.1, or the one at ``section.address``.
+
+    The local cluster has ``cpus`` CPUs, no dashboard and no usage stats
+    (``RAY_USAGE_STATS_ENABLED=0``). Either way the workers get this
+    checkout's ``recipes/`` on their ``PYTHONPATH`` (every machine of a
+    cluster needs the project at the same path, in the same environment) and
+    ``threads`` OpenMP threads.
+    """
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    path = [str(RECIPES_DIR), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    runtime_env = {"env_vars": {
+        "PYTHONPATH": os.pathsep.join(path), "RAY_USAGE_STATS_ENABLED": "0",
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "disable"), "OMP_NUM_THREADS": str(threads),
+    }}
+    # Workers' output stays in Ray's session logs (/tmp/ray/session_latest/logs);
+    # their errors still reach the recipe as exceptions.
+    common = {"runtime_env": runtime_env, "ignore_reinit_error": True, "log_to_driver": False}
+    if section.address is not None:
+        return {"address": section.address, **common}
+    return {"address": "local", "num_cpus": cpus, "include_dashboard": False,
+            "_node_ip_address": "127.0.0.1", "object_store_memory": 256 * 1024**2, **common}
+
+
+def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
+                   policy: PlanningPolicy | None, specs: list[WorkerSpec] | None,
+                   total_frames: int, device: torch.device) -> BaseCollector:
+    """The collector of ``cfg.collector`` for one iteration's frames per batch.
+
+    ``single``: TorchRL's ``Collector`` over ``env`` with ``policy`` in this
+    process. ``multisync``: ``MultiSyncCollector`` with one process per
+    :class:`WorkerSpec`; ``ray``: ``RayCollector`` with one Ray actor per
+    spec. Scaled-out workers build their own env and planner
+    (:func:`worker_env`, :func:`worker_policy`) with the spec's threads; the
+    trainer's weights reach them with :func:`push_weights`. ``policy=None``
+    collects with TorchRL's ``RandomPolicy``.
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector, RandomPolicy
+
+    frames = cfg.env.episodes_per_iteration * cfg.env.episode_length
+    name = cfg.collector.name
+    if name == "single":
+        return Collector(env, policy if policy is not None else RandomPolicy(env.full_action_spec),
+                         frames_per_batch=frames, total_frames=total_frames, device=device)
+    envs = [functools.partial(worker_env, spec) for spec in specs]
+    factories = (None if policy is None
+                 else [functools.partial(worker_policy, spec) for spec in specs])
+    if name == "multisync":
+        from torchrl.weight_update import MultiProcessWeightSyncScheme
+
+        return MultiSyncCollector(
+            envs, policy=policy, policy_factory=factories, frames_per_batch=frames,
+            total_frames=total_frames, cat_results="stack",
+            num_threads=cfg.num_threads, num_sub_threads=cfg.collector.worker_threads,
+            # Copies through queues, applied in each worker on acknowledgement.
+            weight_sync_schemes=None if policy is None else {
+                "policy": MultiProcessWeightSyncScheme()},
+        )
+    require_ray()
+    from torchrl.collectors.distributed import RayCollector
+
+    threads = cfg.collector.worker_threads
+    with warnings.catch_warnings():
+        # "The policy is not an nn.Module ... a no-op": there is no central policy, the
+        # workers build theirs; push_weights sends the weights explicitly.
+        warnings.filterwarnings("ignore", "The policy is not an nn.Module")
+        return RayCollector(
+            envs, policy_factory=factories, frames_per_batch=frames, total_frames=total_frames,
+            collector_class=Collector, sync=True,
+            ray_init_config=ray_init_config(cfg.ray, len(specs) * threads, threads),
+            remote_configs={"num_cpus": threads},
+        )
+
+
+def push_weights(collector: BaseCollector, policy: PlanningPolicy | None) -> None:
+    """Send the world model's current parameters AND buffers (normalisers) to every worker.
+
+    TorchRL's ``update_policy_weights_`` with the weights of ``policy`` (only
+    its world model is a submodule); the workers copy them into their own
+    model in place, acknowledged before the next collection starts. A no-op
+    for the in-process collector (its policy is the trainer's model) and for
+    ``policy=random``.
+    """
+    from torchrl.collectors import Collector
+
+    if policy is None or isinstance(collector, Collector):
+        return
+    collector.update_policy_weights_(TensorDict.from_module(policy).data)
+
+
+def shutdown_collector(collector: BaseCollector) -> None:
+    """Stop the collector and its workers; a Ray driver also disconnects (a local cluster stops)."""
+    if type(collector).__name__ == "RayCollector":
+        collector.shutdown(shutdown_ray=True)
+    else:
+        collector.shutdown()
+
+
+def flat_transitions(data: TensorDictBase) -> TensorDictBase:
+    """A batch of collected transitions as the replay buffer stores them: ``[N]``, episode-contiguous.
+
+    Collectors return ``[T]`` (one env), ``[K, T]`` (a batched env) or
+    ``[W, K, T]`` (workers stacked); flattening in that order keeps each
+    env's stream, and so each full-length episode, contiguous. The
+    collector's bookkeeping and the planner's records are dropped.
+    """
+    data = data.exclude("collector", PLANNING_KEY)
+    data.names = None  # collectors name the time dim; the buffer does not
+    return data.reshape(-1)
 
 
 def train_metrics(result) -> dict[str, float]:
@@ -201,37 +490,115 @@ def train_metrics(result) -> dict[str, float]:
     return out
 
 
-class PlannerMonitor:
-    """Time spent inside the planner and its best costs, gathered through forward hooks.
+PLANNING_KEY = "planning"
+"""Root key of what :class:`PlanningPolicy` records per step (never stored in the replay buffer)."""
 
-    ``best_trajectory_cost`` is the lowest cost of the last CEM iteration of each
-    call (the original logs it every step), averaged over the calls since the
-    last :meth:`pop`.
+
+def reward_scales(reward: torch.nn.Module | None) -> list[torch.Tensor]:
+    """The scale tensors of a ``space="normalized"`` disagreement reward (none otherwise)."""
+    module = getattr(reward, "module", None)
+    scales = (getattr(module, name, None) for name in ("agent_scale", "object_scale"))
+    return [scale for scale in scales if isinstance(scale, torch.Tensor)]
+
+
+def weights_fingerprint(model: torch.nn.Module, reward: torch.nn.Module | None = None) -> int:
+    """A 52-bit hash of every parameter and buffer of ``model`` and of ``reward``'s scales.
+
+    Normalisers are buffers, so they count; so do the scale tensors a
+    ``space="normalized"`` disagreement reward divides by (plain attributes).
+    Equal weights give equal fingerprints on any machine; 52 bits so that the
+    value survives a float64 metric exactly.
+
+    Examples:
+        >>> import torch
+        >>> net = torch.nn.Linear(2, 2)
+        >>> before = weights_fingerprint(net)
+        >>> with torch.no_grad():
+        ...     _ = net.bias.add_(1.0)
+        >>> before == weights_fingerprint(net), before < 2**52
+        (False, True)
+    """
+    digest = hashlib.blake2b(digest_size=8)
+    tensors = sorted(model.state_dict().items())
+    tensors += [(f"reward.{i}", scale) for i, scale in enumerate(reward_scales(reward))]
+    for name, tensor in tensors:
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+    return int.from_bytes(digest.digest(), "little") % 2**52
+
+
+class PlanningPolicy(TensorDictModuleBase):
+    """The collectors' policy: the iCEM planner, and what each call planned with.
+
+    Next to the action it writes, under ``"planning"`` (batch of the input):
+    ``fingerprint`` (:func:`weights_fingerprint` of the world model and reward
+    the call used), ``time`` (the call's seconds, split evenly over the envs
+    of the batch), ``best_cost`` (each env's lowest cost of the last CEM
+    iteration) and ``nan_costs`` (the call's NaN candidate costs, split
+    likewise). Only the world model is a registered submodule, so
+    ``TensorDict.from_module(policy)`` is exactly its parameters and buffers
+    (normalisers included): the weights a collector sends to its workers.
+
+    Args:
+        planner: the :class:`~ceeus_torchrl.planners.ICEMPlanner` over ``model``.
+        model: the world model the planner imagines with.
+        reward: the planner's intrinsic reward (its scales are rebound to
+            ``model``'s before every call, :func:`bind_reward_scales`).
     """
 
-    def __init__(self, planner: torch.nn.Module) -> None:
-        self.planner = planner
-        self._start, self._time, self._costs, self._nan = 0.0, 0.0, [], 0
-        planner.register_forward_pre_hook(self._pre)
-        planner.register_forward_hook(self._post)
+    def __init__(self, planner: ICEMPlanner, model: EnsembleWorldModel,
+                 reward: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+        # Not submodules: the planner's world model IS self.model.
+        self.__dict__["planner"] = planner
+        self.__dict__["reward"] = reward
+        self.in_keys = list(planner.in_keys)
+        self.out_keys = [*planner.out_keys, *((PLANNING_KEY, k) for k in
+                                             ("fingerprint", "time", "best_cost", "nan_costs"))]
 
-    def _pre(self, module, args) -> None:
-        self._start = time.perf_counter()
-
-    def _post(self, module, args, output) -> None:
-        self._time += time.perf_counter() - self._start
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        bind_reward_scales(self.reward, self.model)
+        # Every call: a weight sync writes through ``.data``, which no version
+        # counter sees, so a cached hash could miss it.
+        fingerprint = weights_fingerprint(self.model, self.reward)
+        start = time.perf_counter()
+        tensordict = self.planner(tensordict)
+        seconds = time.perf_counter() - start
+        batch, device = tensordict.batch_size, tensordict.device
+        share = 1.0 / max(1, batch.numel())
         best = self.planner.last_plan.get("best_costs")
-        if best is not None:
-            self._costs.append(best[-1].mean().item())
-        self._nan += self.planner.last_nan_cost_count
+        best = (best[-1].reshape(*batch, 1).float() if best is not None
+                else torch.full((*batch, 1), math.nan, device=device))
+        tensordict.set(PLANNING_KEY, TensorDict({
+            "fingerprint": torch.full((*batch, 1), fingerprint, dtype=torch.int64, device=device),
+            "time": torch.full((*batch, 1), seconds * share, device=device),
+            "best_cost": best,
+            "nan_costs": torch.full((*batch, 1), self.planner.last_nan_cost_count * share,
+                                    device=device),
+        }, batch_size=batch, device=device))
+        return tensordict
 
-    def pop(self) -> dict[str, float]:
-        """The statistics since the last call, as logger metrics."""
-        out = {"time/planning": self._time, "planner/nan_costs": float(self._nan)}
-        if self._costs:
-            out["planner/best_trajectory_cost"] = sum(self._costs) / len(self._costs)
-        self._time, self._costs, self._nan = 0.0, [], 0
-        return out
+
+def planning_metrics(data: TensorDictBase, parallel: int, fingerprint: int | None) -> dict[str, float]:
+    """Planner metrics of one iteration's collected ``data`` (any batch shape).
+
+    ``time/planning`` is the summed planning time divided by ``parallel``
+    (the workers that planned side by side), so it compares with the
+    collection's wall time. ``collector/stale_weight_steps`` counts the steps
+    planned with weights other than ``fingerprint`` (the trainer's, pushed
+    before the collection): 0 unless a weight sync failed.
+    """
+    if PLANNING_KEY not in data.keys():  # policy=random
+        return {"time/planning": 0.0, "planner/nan_costs": 0.0}
+    info = data.get(PLANNING_KEY)
+    out = {"time/planning": info.get("time").sum().item() / parallel,
+           "planner/nan_costs": info.get("nan_costs").sum().round().item(),
+           "planner/best_trajectory_cost": info.get("best_cost").mean().item()}
+    if fingerprint is not None:
+        out["collector/stale_weight_steps"] = float(
+            (info.get("fingerprint") != fingerprint).sum().item())
+    return out
 
 
 # ------------------------------------------------------------------ free play
@@ -288,21 +655,33 @@ def _rng_state(env, planner) -> dict:
         # numpy's state holds an array: stored as a tensor so weights_only loading works.
         "numpy": _numpy_state_to_tensors(np.random.get_state()),
         "python": random.getstate(),
-        # The collector has already reset the env for the next episode: store the
-        # generator as it was before that reset, so the resumed run redraws it.
-        "env": env.base_env.last_reset_rng_state,
-        "planner": planner.planning_state(),
+        # The collector has already reset the envs for the next episode: store each
+        # generator as it was before that reset, so the resumed run redraws it. None:
+        # the envs and planners live in scaled-out workers and are not saved.
+        "env": None if env is None else [e.last_reset_rng_state for e in base_envs(env)],
+        "planner": None if planner is None else planner.planning_state(),
     }
 
 
-def _set_rng_state(state: Mapping, env) -> None:
+def _set_rng_state(state: Mapping, env) -> bool:
+    """Restore the global generators, and the envs' where saved; whether the envs' were."""
     import random
 
     torch.set_rng_state(state["torch"])
     name, keys, pos, has_gauss, cached = state["numpy"]
     np.random.set_state((name, keys.numpy(), pos, has_gauss, cached))
     random.setstate(state["python"])
-    env.base_env.set_rng_state(state["env"])
+    saved = state["env"]
+    if isinstance(saved, Mapping):  # a checkpoint of one env (before env.num_envs)
+        saved = [saved]
+    if env is None or saved is None:
+        return False
+    envs = base_envs(env)
+    if len(saved) != len(envs):
+        return False
+    for base, env_state in zip(envs, saved, strict=True):
+        base.set_rng_state(env_state)
+    return True
 
 
 def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayConfig, history, model,
@@ -314,8 +693,10 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
     the model with its normalisers (``model_iter_0250.pt`` is the model after
     250 iterations, the original's ``checkpoints_249``). ``resume/`` holds
     the resolved config and everything an exact resume
-    needs: optimiser, planner state, all RNG states, the iteration counter, the
-    metric history and the replay buffer. It is written to ``resume.tmp/`` and
+    needs: optimiser, planner state, all RNG states (each env's of a batched
+    env), the iteration counter, the metric history and the replay buffer;
+    ``env`` and ``planner`` are ``None`` for scaled-out collectors, whose
+    envs and planners live in their workers. It is written to ``resume.tmp/`` and
     swapped in by renames, so a crash at any point leaves a complete previous
     checkpoint (``resume/`` or, mid-swap, ``resume.old/``).
     """
@@ -357,9 +738,12 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
 
 RESUMABLE_KEYS = (
     "resume", "device", "num_threads", "logger", "wandb", "video", "video_steps",
-    "plot_every", "checkpoint_every", "output_dir",
+    "plot_every", "checkpoint_every", "collector", "ray", "output_dir",
 )
-"""Top-level keys a resumed run may change; every other setting is the run's own."""
+"""Top-level keys a resumed run may change; every other setting is the run's own.
+
+``collector`` and ``ray`` included: a run may be scaled out (or back) when
+it resumes; only a ``collector=single`` run resumed as one is exact."""
 
 
 def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
@@ -449,20 +833,28 @@ def read_resume_state(folder: Path) -> dict:
 
 
 def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env,
-                      buffer) -> tuple[int, list[dict], dict | None, dict]:
+                      buffer) -> tuple[int, list[dict], dict | None, dict | None]:
     """Restore a run from its resume ``state`` (all but the planner, see below).
+
+    ``env``: the in-process collection env (``None`` for scaled-out
+    collectors, whose envs live in their workers).
 
     Returns:
         The next iteration, the metric history, the logger state and the
-        planner state. Restore the planner with ``load_planning_state`` only
-        after building the collector: the collector runs the policy once when
-        it is built, which would advance the restored generators.
+        planner state, ``None`` where the envs' generators could not be
+        restored (the run was collected by workers, or ``env`` is ``None``):
+        then the resumed run is not exact and draws new streams
+        (:func:`stream_seed`). Restore the planner with
+        ``load_planning_state`` only after building the collector: the
+        collector runs the policy once when it is built, which would advance
+        the restored generators.
     """
     model.load_state_dict(state["model"])
     trainer.load_state_dict(state["trainer"])
-    _set_rng_state(state["rng"], env)
+    exact = _set_rng_state(state["rng"], env)
     buffer.loads(folder / "buffer")
-    return state["iteration"], list(state["history"]), state["logger"], state["rng"]["planner"]
+    planner = state["rng"]["planner"] if exact else None
+    return state["iteration"], list(state["history"]), state["logger"], planner
 
 
 def truncate_csv_logs(log_dir: Path, start_iteration: int) -> None:

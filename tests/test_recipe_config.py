@@ -57,7 +57,9 @@ def test_free_play_defaults_come_from_the_registry(env):
     assert cfg.env.iterations == task.iterations
     preset = training_preset(env, "gnn")
     assert cfg.model.hidden == preset.hidden
-    assert dataclasses.asdict(cfg.model.train) == preset.trainer_kwargs()
+    train = dataclasses.asdict(cfg.model.train)
+    assert train.pop("compile") is True  # the compiled training step, by default
+    assert train == preset.trainer_kwargs()
 
 
 @pytest.mark.parametrize(
@@ -96,10 +98,36 @@ def test_mlp_baseline_is_table_s7():
     assert (cfg.model.hidden, cfg.model.train.batch_size) == (128, 128)
 
 
+def test_collection_defaults_one_thread_one_env_in_this_process():
+    cfg = _load("cee_us")
+    assert (cfg.num_threads, cfg.env.num_envs) == (1, 1)
+    assert (cfg.collector.name, cfg.collector.workers, cfg.collector.worker_threads) == (
+        "single", 1, 1)
+    assert cfg.ray.address is None and cfg.envs_per_iteration == 1
+    for name in ("multisync", "ray"):
+        scaled = _load("cee_us", f"collector={name}", "env.num_envs=5")
+        assert (scaled.collector.name, scaled.collector.workers) == (name, 2)
+        assert scaled.envs_per_iteration == 10  # 20 CONSTRUCTION episodes: 2 batches of 10
+    assert _load("cee_us", "num_threads=null").num_threads is None
+    assert _load("zero_shot", "task=push", "checkpoint=x").num_threads == 1
+
+
+@pytest.mark.parametrize("value", [True, False])
+def test_train_compile_reaches_the_trainer(value):
+    from ceeus_torchrl.models import GNNEnsemble
+
+    cfg = _load("cee_us", "env=playground", f"model.train.compile={value}")
+    trainer = utils.make_trainer(cfg.model.train, GNNEnsemble.preset("playground", hidden=8),
+                                 seed=0)
+    assert trainer.compiled is value
+    assert trainer.optimizer.param_groups[0]["fused"] is (True if value else None)
+
+
 def test_smoke_budget_shrinks_every_loop():
     cfg = _load("cee_us", "env=playground", "budget=smoke")
     assert cfg.env.iterations <= 2 and cfg.env.episode_length <= 10
     assert cfg.planner.num_samples <= 16 and cfg.model.train.epochs <= 2
+    assert not cfg.planner.compile and not cfg.model.train.compile
 
 
 @pytest.mark.parametrize("env,name", ZERO_SHOT_TASKS)
@@ -194,7 +222,15 @@ def test_original_profile_keeps_values_named_on_the_command_line_even_the_papers
      (["env.objects=[cube,foo]"], "env.objects"),
      (["model.init=foo"], "model.init"),
      (["model.train.normalizer_mode=all"], "model.train.normalizer_mode"),
-     (["intrinsic_reward.disagreement=max"], "intrinsic_reward.disagreement")],
+     (["intrinsic_reward.disagreement=max"], "intrinsic_reward.disagreement"),
+     (["env.num_envs=0"], "env.num_envs"),
+     (["env.num_envs=3"], "env.num_envs"),  # 10 episodes per iteration
+     (["collector.workers=2"], "collector.workers"),  # collector=single
+     (["collector=multisync", "collector.workers=3"], "collector.workers"),
+     (["collector=ray", "env.num_envs=5", "collector.workers=5"], "collector.workers"),
+     (["collector=multisync", "collector.worker_threads=0"], "collector.worker_threads"),
+     (["num_threads=0"], "num_threads"),
+     (["ray.address=''"], "ray.address")],
 )
 def test_free_play_bad_values_exit_naming_the_key(overrides, named):
     with pytest.raises(SystemExit) as exit_:
@@ -246,7 +282,9 @@ def test_zero_shot_bad_values_exit_naming_the_key(overrides, named):
     "override",
     ["planner.init_std=0.8", "env.num_blocks=6", "model.train.lr=1e-4", "device=cuda", "seed=3",
      "num_threads=2", "env.iterations=5", "resume=true", "resume=false", "video=true",
-     "model.train.normalizer_mode=running", "intrinsic_reward.space=normalized"],
+     "model.train.normalizer_mode=running", "intrinsic_reward.space=normalized",
+     "env.num_envs=2", "collector.worker_threads=2", "ray.address=auto",
+     "ray.address=10.0.0.1:6379"],
 )
 def test_free_play_accepts_the_readme_overrides(override):
     key, value = override.split("=")

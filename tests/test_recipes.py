@@ -141,28 +141,41 @@ def test_free_play_and_zero_shot_construction(tmp_path: Path):
     assert proc.returncode != 0 and "trained in 'construction'" in proc.stderr
 
 
+def kill_after_first_checkpoint(run_dir: Path, *overrides: str) -> dict:
+    """Start a free-play run, SIGKILL it once its first checkpoint exists; that checkpoint."""
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=playground",
+         "budget=smoke", f"output_dir={run_dir}", "num_threads=1", *overrides],
+        cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its workers too
+    )
+    deadline = time.time() + 600
+    while not (run_dir / "resume" / "state.pt").is_file():
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        assert time.time() < deadline
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return load_state(run_dir / "resume" / "state.pt")
+
+
 @pytest.mark.slow
-def test_killed_run_resumes_exactly(tmp_path: Path):
-    """A run killed after its first checkpoint and resumed ends like an uninterrupted run."""
-    extra = ("env.iterations=3",)
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_killed_run_resumes_exactly(tmp_path: Path, num_envs: int):
+    """A run killed after its first checkpoint and resumed ends like an uninterrupted run.
+
+    With K=2 envs per planning call (two episodes of each env per iteration) too:
+    every env's generator and the planner's per-env streams are restored.
+    """
+    extra = ("env.iterations=3", f"env.num_envs={num_envs}",
+             f"env.episodes_per_iteration={2 * num_envs}")
     full = tmp_path / "full"
     free_play(full, "playground", *extra)
 
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=playground",
-         "budget=smoke", f"output_dir={killed}", "num_threads=1", *extra],
-        cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 600
-    while not (killed / "resume" / "state.pt").is_file():
-        assert proc.poll() is None, "the run ended before its first checkpoint"
-        assert time.time() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    first = load_state(killed / "resume" / "state.pt")
+    first = kill_after_first_checkpoint(killed, *extra)
     assert first["iteration"] < 3
+    assert len(first["rng"]["env"]) == num_envs
 
     free_play(killed, "playground", *extra, "resume=true")
     a = load_state(full / "resume" / "state.pt")
@@ -180,6 +193,43 @@ def test_killed_run_resumes_exactly(tmp_path: Path):
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2]
 
 
+@pytest.mark.slow
+def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_data(tmp_path: Path):
+    """Two local workers: every step planned with the iteration's weights; a killed run goes on."""
+    extra = ("env.iterations=3", "collector=multisync", "collector.workers=2",
+             "intrinsic_reward.space=normalized")
+    run = tmp_path / "run"
+    first = kill_after_first_checkpoint(run, *extra)
+    done = first["iteration"]
+    assert 1 <= done < 3 and first["rng"]["env"] is None  # the workers' streams are not saved
+    free_play(run, "playground", *extra)
+    state = load_state(run / "resume" / "state.pt")
+    steps = 2 * 10  # smoke: 2 episodes of 10 steps per iteration
+    assert state["iteration"] == 3
+    assert [h["iteration"] for h in state["history"]] == [0, 1, 2]
+    assert [h["buffer_size"] for h in state["history"]] == [steps, 2 * steps, 3 * steps]
+    assert all(h["collector/stale_weight_steps"] == 0 for h in state["history"])
+    # The weights each iteration planned with are the trainer's after the previous one.
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from ceeus_torchrl.models import load_world_model  # noqa: PLC0415
+
+    import utils  # noqa: PLC0415
+
+    for i in (1, 2):
+        model = load_world_model(run / "checkpoints" / f"model_iter_{i:04d}.pt")
+        reward = utils.make_disagreement_reward(
+            utils.configs.IntrinsicRewardSection(space="normalized"), model)
+        assert state["history"][i]["weights_fingerprint"] == utils.weights_fingerprint(
+            model, reward), i
+    assert len({h["weights_fingerprint"] for h in state["history"]}) == 3
+    # The resumed workers drew new streams (the resumed iteration does not replay iteration 0).
+    buffer = TensorDict.load_memmap(run / "resume" / "buffer" / "storage")
+    obs = buffer["objects", "observation"]
+    assert not torch.equal(obs[done * steps], obs[0])
+    rows = (run / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2]
+
+
 def test_bad_config_values_fail_at_start_up(tmp_path: Path):
     """Unknown keys, wrong types and out-of-range values stop the recipe, naming the key."""
     cases = {
@@ -188,10 +238,12 @@ def test_bad_config_values_fail_at_start_up(tmp_path: Path):
         "planner.horizon=10": "planner.horizon",  # misspelled key, refused by Hydra
         "planner.num_elites=500": "planner.num_elites",  # ICEMConfig.__post_init__
         "model.ensemble_size=1": "model.ensemble_size",
+        "env.num_envs=3": "env.num_envs",  # smoke: 2 episodes per iteration
+        "collector=multisync collector.workers=4": "collector.workers",
     }
     for override, named in cases.items():
         proc = run_recipe("cee_us.py", "env=playground", "budget=smoke",
-                          f"output_dir={tmp_path / 'bad'}", override, check=False)
+                          f"output_dir={tmp_path / 'bad'}", *override.split(), check=False)
         assert proc.returncode != 0, override
         assert named in proc.stderr, (override, proc.stderr[-2000:])
     assert not (tmp_path / "bad" / "config.yaml").exists()

@@ -160,7 +160,7 @@ def playground_xml(objects: Sequence[str], arena_size: float = ARENA_SIZE) -> st
   <default>
     <joint armature="0" damping="0" limited="true"/>
     <geom contype="1" conaffinity="1" rgba="1 1 1 1" condim="3" friction="1 0.005 0.0001"
-          density="1000" solmix="1" solimp="0.9 0.95 0.001" solref="0.02 1" margin="0" gap="0"/>
+          density="1000" solimp="0.9 0.95 0.001" solref="0.02 1" margin="0" gap="0"/>
   </default>
   <asset>
     <texture name="floor" type="2d" builtin="checker" width="256" height="256"

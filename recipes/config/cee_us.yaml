@@ -9,6 +9,7 @@ defaults:
   - env: construction
   - model: gnn
   - model_preset: ${env}_${model}   # the paper's width and training for env x model
+  - collector: single               # single | multisync | ray (recipes/configs.py)
   - budget: paper
 
 hydra:

@@ -13,6 +13,7 @@ planner:
 model:
   train:
     epochs: 2
+    compile: false      # likewise
 checkpoint_every: 1
 plot_every: 1
 heldout_episodes: 1
