@@ -210,7 +210,7 @@ def main() -> None:
           f"{STEPS_PER_ITERATION} steps, {steps / 1e6:.1f} M gradient steps of batch "
           f"{preset.batch_size} x {model.ensemble_size}); device {device}, torch threads "
           f"{threads}")
-    for k in sorted(plan):
+    for k in sorted(k for k in plan if k != "W"):
         print(f"  planning call, K = {k:2d} envs: {plan[k] * 1e3:8.1f} ms "
               f"= {plan[k] / k * 1e3:7.1f} ms per env step")
     if args.workers > 1:
