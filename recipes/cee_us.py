@@ -153,7 +153,8 @@ def main(raw: DictConfig) -> None:
         buffer.extend(utils.flat_transitions(data).cpu())
 
         t_train = time.perf_counter()
-        losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
+        with utils.torch_threads(cfg.model.train.num_threads):  # the workers wait meanwhile
+            losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
         train_time = time.perf_counter() - t_train
         # Every worker plans the next iteration with the new weights and normalisers.
         utils.push_weights(collector, policy)

@@ -147,6 +147,10 @@ class TrainSection:
     compile: bool = True
     """torch.compile the training step (same losses; ~1.5-2x faster on a CPU after a
     10-60 s compile in the first training call, CUDA graphs on a GPU)."""
+    num_threads: int | None = None
+    """torch threads while training; ``None``: the recipe's ``num_threads``. The
+    collectors' workers wait while the model trains, so with W workers on W free
+    cores ``W`` threads use them (``bench_training.py``: 1.4-1.85x at 2 threads)."""
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "batch_size", "epochs")
@@ -154,6 +158,8 @@ class TrainSection:
         _require(self, self.weight_decay >= 0, "weight_decay", ">= 0")
         _require(self, self.adam_eps > 0, "adam_eps", "> 0")
         _one_of(self, "normalizer_mode", NORMALIZER_MODES)
+        if self.num_threads is not None:
+            _at_least(self, 1, "num_threads")
 
 
 @dataclass

@@ -5,6 +5,7 @@ Everything here composes library pieces; nothing of the library imports it.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import dataclasses
 import functools
@@ -14,7 +15,7 @@ import os
 import shutil
 import time
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -209,7 +210,21 @@ def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
     """The ensemble trainer with the model section's training settings."""
     from ceeus_torchrl.models import EnsembleTrainer
 
-    return EnsembleTrainer(model, **dataclasses.asdict(train), seed=seed)
+    kwargs = dataclasses.asdict(train)
+    del kwargs["num_threads"]  # the recipe's, see torch_threads
+    return EnsembleTrainer(model, **kwargs, seed=seed)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch threads (``None``: as they are), then restore."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # ----------------------------------------------------------------- collection
@@ -739,8 +754,9 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
 RESUMABLE_KEYS = (
     "resume", "device", "num_threads", "logger", "wandb", "video", "video_steps",
     "plot_every", "checkpoint_every", "collector", "ray", "output_dir",
+    "model.train.num_threads", "model.train.compile",
 )
-"""Top-level keys a resumed run may change; every other setting is the run's own.
+"""Keys (and sections) a resumed run may change; every other setting is the run's own.
 
 ``collector`` and ``ray`` included: a run may be scaled out (or back) when
 it resumes; only a ``collector=single`` run resumed as one is exact."""
@@ -795,7 +811,7 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
     conflicts = [
         f"{key}: the run has {old.get(key)!r}, the command line gives {current.get(key)!r}"
         for key in sorted(named)
-        if key.split(".")[0] not in RESUMABLE_KEYS and current.get(key) != old.get(key)
+        if not _resumable(key) and current.get(key) != old.get(key)
     ]
     if conflicts:
         raise ConfigError(
@@ -807,8 +823,13 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
     except Exception as err:  # noqa: BLE001 - any mismatch means an older recipe's run
         raise ConfigError(f"the run's saved config does not fit this recipe: {err}") from err
     for key in RESUMABLE_KEYS:
-        merged[key] = cfg[key]
+        OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False)
     return configs.load(merged)
+
+
+def _resumable(key: str) -> bool:
+    """Whether ``key`` is, or lies in, one of :data:`RESUMABLE_KEYS`."""
+    return any(key == name or key.startswith(f"{name}.") for name in RESUMABLE_KEYS)
 
 
 def find_resume_state(run_dir: Path) -> Path | None:

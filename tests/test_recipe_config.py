@@ -59,6 +59,7 @@ def test_free_play_defaults_come_from_the_registry(env):
     assert cfg.model.hidden == preset.hidden
     train = dataclasses.asdict(cfg.model.train)
     assert train.pop("compile") is True  # the compiled training step, by default
+    assert train.pop("num_threads") is None  # the recipe's num_threads
     assert train == preset.trainer_kwargs()
 
 
@@ -121,6 +122,17 @@ def test_train_compile_reaches_the_trainer(value):
                                  seed=0)
     assert trainer.compiled is value
     assert trainer.optimizer.param_groups[0]["fused"] is (True if value else None)
+
+
+def test_train_num_threads_applies_while_training():
+    cfg = _load("cee_us", "env=playground", "model.train.num_threads=2")
+    assert cfg.model.train.num_threads == 2
+    before = utils.torch.get_num_threads()
+    with utils.torch_threads(cfg.model.train.num_threads):
+        assert utils.torch.get_num_threads() == 2
+    assert utils.torch.get_num_threads() == before
+    with utils.torch_threads(_load("cee_us").model.train.num_threads):
+        assert utils.torch.get_num_threads() == before
 
 
 def test_smoke_budget_shrinks_every_loop():
@@ -222,6 +234,7 @@ def test_original_profile_keeps_values_named_on_the_command_line_even_the_papers
      (["env.objects=[cube,foo]"], "env.objects"),
      (["model.init=foo"], "model.init"),
      (["model.train.normalizer_mode=all"], "model.train.normalizer_mode"),
+     (["model.train.num_threads=0"], "model.train.num_threads"),
      (["intrinsic_reward.disagreement=max"], "intrinsic_reward.disagreement"),
      (["env.num_envs=0"], "env.num_envs"),
      (["env.num_envs=3"], "env.num_envs"),  # 10 episodes per iteration
@@ -321,9 +334,18 @@ def test_resumed_config_keeps_the_runs_settings():
                                ["output_dir=x", "device=cpu"])
     resumed = dataclasses.asdict(cfg)
     assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
-    for key in saved.keys() - set(utils.RESUMABLE_KEYS):
-        assert resumed[key] == saved[key], key
+    flat_resumed, flat_saved = utils.flat_config(resumed), utils.flat_config(saved)
+    for key in flat_saved:
+        if not utils._resumable(key):
+            assert flat_resumed[key] == flat_saved[key], key
     assert isinstance(cfg.env, configs.PlaygroundSection)
+    # Threads and the compiled training step may change on resume; the rest of model may not.
+    overrides = ["model.train.num_threads=2", "model.train.compile=false"]
+    cfg = utils.resumed_config(_compose("cee_us", *overrides), saved, overrides)
+    assert (cfg.model.train.num_threads, cfg.model.train.compile) == (2, False)
+    assert cfg.model.train.epochs == saved["model"]["train"]["epochs"]
+    with pytest.raises(utils.ConfigError, match="model.train.lr"):
+        utils.resumed_config(_compose("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
     with pytest.raises(utils.ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
         utils.resumed_config(_compose("cee_us", "seed=3", "planner.num_samples=8"), saved,
                              ["seed=3", "planner.num_samples=8"])
