@@ -146,7 +146,7 @@ class TrainSection:
     adam_eps: float = MISSING
     compile: bool = True
     """torch.compile the training step (same losses; ~1.5-2x faster on a CPU after a
-    10-60 s compile in the first training call, CUDA graphs on a GPU)."""
+    5-60 s compile in the first training call, CUDA graphs on a GPU)."""
     num_threads: int | None = None
     """torch threads while training; ``None``: the recipe's ``num_threads``. The
     collectors' workers wait while the model trains, so with W workers on W free
