@@ -181,6 +181,17 @@ def member_losses(
 
     Returns:
         The loss of each member.
+
+    Examples:
+        >>> import torch
+        >>> from ceeus_torchrl.models import GNNEnsemble
+        >>> net = GNNEnsemble(agent_dim=2, object_dim=3, action_dim=2, hidden=8).module
+        >>> g, x, a = torch.randn(5, 4, 2), torch.randn(5, 4, 3, 3), torch.rand(5, 4, 2)
+        >>> mean = member_losses(net, g, x, None, a, g, x)
+        >>> padded = member_losses(net, g, x, None, a, g, x, torch.tensor([0.5, 0.5, 0.0, 0.0]))
+        >>> mean.shape, bool(torch.allclose(padded, member_losses(net, g[:, :2], x[:, :2], None,
+        ...                                                         a[:, :2], g[:, :2], x[:, :2])))
+        (torch.Size([5]), True)
     """
     pg, px = net.predict_normalized_deltas(agent, objects, static, action)
     tg, tx = net.normalized_targets(agent, objects, next_agent, next_objects)
