@@ -181,28 +181,13 @@ def make_disagreement_reward(section: configs.IntrinsicRewardSection,
     """The intrinsic reward; normalised units read the model's target normaliser scales."""
     from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
-    # The model's output (delta) normaliser scales, updated in place by training.
-    scales = _normaliser_scales(model) if section.space == "normalized" else {}
+    # The model's output (delta) normalisers themselves, not their scale tensors: the
+    # reward reads their current scales, also after a weight sync replaced the buffers
+    # (TorchRL's first sync of a worker does).
+    scales = ({"agent_scale": model.module.agent_delta_norm,
+               "object_scale": model.module.object_delta_norm}
+              if section.space == "normalized" else {})
     return EnsembleDisagreementReward(section.disagreement, section.space, **scales)
-
-
-def _normaliser_scales(model: EnsembleWorldModel) -> dict[str, torch.Tensor]:
-    return {"agent_scale": model.module.agent_delta_norm.scale,
-            "object_scale": model.module.object_delta_norm.scale}
-
-
-def bind_reward_scales(reward: torch.nn.Module, model: EnsembleWorldModel) -> None:
-    """Point a ``space="normalized"`` disagreement reward at the model's normaliser scales.
-
-    The reward holds the scale TENSORS (plain attributes, not buffers). Training
-    updates them in place, but a weight sync that swaps a module's buffers for
-    new tensors (TorchRL's first sync of a worker, ``TensorDict.to_module``)
-    leaves the reward with the old ones; rebinding before every planning call
-    keeps it on the scales the model holds now. A no-op for raw units.
-    """
-    if getattr(reward, "space", None) == "normalized":
-        for name, scale in _normaliser_scales(model).items():
-            setattr(reward.module, name, scale)
 
 
 def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
@@ -510,9 +495,10 @@ PLANNING_KEY = "planning"
 
 
 def reward_scales(reward: torch.nn.Module | None) -> list[torch.Tensor]:
-    """The scale tensors of a ``space="normalized"`` disagreement reward (none otherwise)."""
+    """The scales a ``space="normalized"`` disagreement reward divides by now (none otherwise)."""
     module = getattr(reward, "module", None)
     scales = (getattr(module, name, None) for name in ("agent_scale", "object_scale"))
+    scales = (getattr(s, "scale", s) for s in scales)  # a normaliser's current scale
     return [scale for scale in scales if isinstance(scale, torch.Tensor)]
 
 
@@ -557,8 +543,8 @@ class PlanningPolicy(TensorDictModuleBase):
     Args:
         planner: the :class:`~ceeus_torchrl.planners.ICEMPlanner` over ``model``.
         model: the world model the planner imagines with.
-        reward: the planner's intrinsic reward (its scales are rebound to
-            ``model``'s before every call, :func:`bind_reward_scales`).
+        reward: the planner's intrinsic reward (for ``space="normalized"`` it
+            reads ``model``'s normalisers, :func:`make_disagreement_reward`).
     """
 
     def __init__(self, planner: ICEMPlanner, model: EnsembleWorldModel,
@@ -573,7 +559,6 @@ class PlanningPolicy(TensorDictModuleBase):
                                              ("fingerprint", "time", "best_cost", "nan_costs"))]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        bind_reward_scales(self.reward, self.model)
         # Every call: a weight sync writes through ``.data``, which no version
         # counter sees, so a cached hash could miss it.
         fingerprint = weights_fingerprint(self.model, self.reward)

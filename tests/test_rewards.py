@@ -89,6 +89,26 @@ def test_disagreement_normalized_space_and_options():
         EnsembleDisagreementReward().module(agent[:, :1], objects[:, :1])
 
 
+def test_disagreement_reads_normaliser_modules_at_every_call():
+    """Given the normalisers, the reward follows their scales, also when a weight sync
+    replaces their buffers (new tensors) instead of updating them in place."""
+    from ceeus_torchrl.models import RunningNormalizer
+
+    torch.manual_seed(2)
+    agent, objects = torch.randn(4, 5, 10), torch.randn(4, 5, 3, 12)
+    a_norm, o_norm = RunningNormalizer(10), RunningNormalizer(12)
+    reward = EnsembleDisagreementReward(space="normalized", agent_scale=a_norm,
+                                        object_scale=o_norm)
+    assert not list(reward.parameters()) and not list(reward.buffers())  # the model's, not its
+    torch.testing.assert_close(reward.module(agent, objects),
+                               EnsembleDisagreementReward().module(agent, objects))
+    a_scale, o_scale = torch.rand(10) + 0.5, torch.rand(12) + 0.5
+    a_norm.scale, o_norm.scale = a_scale, o_scale  # replaced, as TensorDict.to_module does
+    expected = EnsembleDisagreementReward(space="normalized", agent_scale=a_scale,
+                                          object_scale=o_scale).module(agent, objects)
+    torch.testing.assert_close(reward.module(agent, objects), expected)
+
+
 def test_disagreement_fast_path_signature():
     """The inner module takes the in_keys tensors positionally (the fast path calls it so)."""
     reward = EnsembleDisagreementReward()

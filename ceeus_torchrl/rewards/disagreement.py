@@ -18,6 +18,9 @@ from torch import nn
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
 
+Scale = torch.Tensor | nn.Module
+"""A per-dim scale: a tensor, or a module with a ``scale`` tensor (a normaliser)."""
+
 DISAGREEMENT_KINDS = ("std", "var")
 """Spread measures of the members' predictions."""
 DISAGREEMENT_SPACES = ("raw", "normalized")
@@ -48,24 +51,28 @@ class _Disagreement(nn.Module):
         self,
         kind: str,
         ddof: int,
-        agent_scale: torch.Tensor | None,
-        object_scale: torch.Tensor | None,
+        agent_scale: Scale | None,
+        object_scale: Scale | None,
         use_agent: bool,
         use_objects: bool,
     ) -> None:
         super().__init__()
         self.kind = kind
         self.ddof = ddof
-        # Plain attributes, not buffers: a normaliser's ``scale`` buffer passed
-        # here is updated in place during training and stays current.
-        self.agent_scale = agent_scale
-        self.object_scale = object_scale
+        # Plain attributes, not buffers or submodules: a normaliser's ``scale``
+        # buffer is updated in place during training, and a normaliser module
+        # (read at every call) stays current even when its buffers are replaced;
+        # either way it belongs to the world model, which moves and saves it.
+        self.__dict__["agent_scale"] = agent_scale
+        self.__dict__["object_scale"] = object_scale
         self.use_agent = use_agent
         self.use_objects = use_objects
 
-    def _scaled(self, spread: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
+    def _scaled(self, spread: torch.Tensor, scale: Scale | None) -> torch.Tensor:
         if scale is None:
             return spread
+        if isinstance(scale, nn.Module):
+            scale = scale.scale
         scale = scale.to(spread.dtype)
         return spread / (scale if self.kind == "std" else scale.square())
 
@@ -103,10 +110,13 @@ class EnsembleDisagreementReward(TensorDictModule):
         space: ``"raw"`` (original, default) or ``"normalized"``: divide each
             dim's spread by the world model's target-normaliser std (the
             variance by its square), so all dims weigh alike.
-        agent_scale: per-dim scale ``[d_agent]`` for ``space="normalized"``,
-            e.g. the transition model's ``agent_delta_norm.scale`` (a buffer
-            updated in place, so it stays current).
-        object_scale: per-dim scale ``[d_obj]``, e.g. ``object_delta_norm.scale``.
+        agent_scale: per-dim scale ``[d_agent]`` for ``space="normalized"``:
+            a tensor, or a module whose ``scale`` is read at every call, e.g.
+            the transition model's ``agent_delta_norm`` (a
+            :class:`~ceeus_torchrl.models.RunningNormalizer`). The module stays
+            current even where a weight sync replaces its buffers (TorchRL's
+            collectors do); a tensor only through in-place updates.
+        object_scale: per-dim scale ``[d_obj]``, e.g. ``object_delta_norm``.
         ddof: delta degrees of freedom (1: unbiased, ``M - 1`` in the
             denominator, as the original).
         use_agent: include the agent dims (True, as the original).
@@ -139,8 +149,8 @@ class EnsembleDisagreementReward(TensorDictModule):
         disagreement: Literal["std", "var"] = "std",
         space: Literal["raw", "normalized"] = "raw",
         *,
-        agent_scale: torch.Tensor | None = None,
-        object_scale: torch.Tensor | None = None,
+        agent_scale: Scale | None = None,
+        object_scale: Scale | None = None,
         ddof: int = 1,
         use_agent: bool = True,
         use_objects: bool = True,
