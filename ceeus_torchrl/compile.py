@@ -9,7 +9,7 @@ from typing import Any, Literal
 import torch
 from torch.utils._pytree import tree_map
 
-__all__ = ["CompiledOrEager", "default_compile_kwargs"]
+__all__ = ["CompiledOrEager", "compile_or_none", "default_compile_kwargs"]
 
 
 def default_compile_kwargs(device: torch.device | str) -> dict[str, Any]:
@@ -97,3 +97,33 @@ class CompiledOrEager:
             return self._eager(*args)
         self.state = "compiled"
         return out
+
+
+def compile_or_none(
+    fn: Callable[..., Any],
+    compile: bool | Mapping[str, Any],
+    device: torch.device | str,
+    *,
+    owner: str,
+) -> CompiledOrEager | None:
+    """A hot path's ``compile`` option applied: ``None`` when off, else :class:`CompiledOrEager`.
+
+    Args:
+        fn: the function to compile.
+        compile: ``False``, ``True`` (:func:`default_compile_kwargs`) or a dict of
+            ``torch.compile`` keyword arguments applied over those defaults.
+        device: where ``fn`` runs.
+        owner: who compiles, for the fallback warning.
+
+    Examples:
+        >>> compile_or_none(torch.sin, False, "cpu", owner="example") is None
+        True
+        >>> compile_or_none(torch.sin, {"fullgraph": True}, "cpu", owner="example").state
+        'untried'
+    """
+    if not compile:
+        return None
+    kwargs = default_compile_kwargs(device)
+    if isinstance(compile, Mapping):
+        kwargs.update(compile)
+    return CompiledOrEager(fn, kwargs, owner=owner)

@@ -25,7 +25,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
-from ceeus_torchrl.compile import CompiledOrEager, default_compile_kwargs
+from ceeus_torchrl.compile import CompiledOrEager, compile_or_none
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models._base import EnsembleDynamicsNet
 from ceeus_torchrl.models.presets import (
@@ -303,12 +303,9 @@ class EnsembleTrainer:
         device = self.device
         if compile is None:
             compile = device.type == "cuda"
-        self._step: CompiledOrEager | None = None
-        if compile:
-            kwargs = default_compile_kwargs(device)
-            if isinstance(compile, Mapping):
-                kwargs.update(compile)
-            self._step = CompiledOrEager(member_losses, kwargs, owner="EnsembleTrainer")
+        self._step: CompiledOrEager | None = compile_or_none(
+            member_losses, compile, device, owner="EnsembleTrainer"
+        )
         self.compiled = self._step is not None
         """Whether the training step is compiled."""
         self.optimizer = torch.optim.Adam(

@@ -25,7 +25,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from ceeus_torchrl.compile import CompiledOrEager, default_compile_kwargs
+from ceeus_torchrl.compile import compile_or_none
 from ceeus_torchrl.keys import REWARD_PER_MEMBER
 from ceeus_torchrl.planners.colored_noise import colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
@@ -179,11 +179,10 @@ class ICEMPlanner(MPCPlannerBase):
                 f"(e.g. ObjectCentricModelEnv), not {type(env).__name__}"
             )
         self._step: Callable | None = None
-        if compile:
-            kwargs = default_compile_kwargs(self._device)
-            if isinstance(compile, Mapping):
-                kwargs.update(compile)
-            self._step = CompiledOrEager(env.imagine_step, kwargs, owner="ICEMPlanner")
+        if compile:  # only an ImaginationEnv (checked above) has an imagine_step
+            self._step = compile_or_none(
+                env.imagine_step, compile, self._device, owner="ICEMPlanner"
+            )
         self.compiled = self._step is not None
         """Whether the imagined step is compiled."""
 
