@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -309,7 +310,7 @@ class FreePlayConfig(RecipeConfig):
     checkpoint_every: int = 25  # iterations (one is always written at the end)
     plot_every: int = 25  # iterations (one plot is always made at the end)
     # PLAYGROUND wall metric: position | original (also tests velocities, docs/deviations.md D18)
-    wall_check: str = "position"
+    wall_check: str = "original"
     heldout_episodes: int = 50  # held-out model-test episodes, collected once (the original: 50)
     heldout_seed: int = 10  # env seed of the held-out set (the original's)
     intrinsic_reward: IntrinsicRewardSection = field(default_factory=IntrinsicRewardSection)
@@ -347,7 +348,9 @@ class TaskSection:
     name: str = MISSING
     env: str = MISSING
     episode_length: int | None = None  # None: the task's own (push: 700 above five objects)
-    reward_form: str = "paper"  # paper | original (the original code's cost form)
+    # paper | original; each task option defaults to the form behind the published
+    # numbers (Task.published_reward_form: the original code's where the task has one)
+    reward_form: str = "paper"
     # paper | original (push: the original's box check behind the published rates)
     success_form: str = "paper"
 
@@ -375,17 +378,102 @@ class ZeroShotConfig(RecipeConfig):
         super().__post_init__()
         _require(self, self.env == self.task.env, "env",
                  f"{self.task.env!r}, the env of task={self.task.name}")
-        limit = MAX_OBJECTS if self.env == "playground" else MAX_BLOCKS
+        limit = object_limit(self.env)
         _require(self, 1 <= self.num_objects <= limit, "num_objects", f"in 1..{limit}")
         _at_least(self, 1, "episodes")
 
     def env_kwargs(self) -> dict[str, Any]:
         """The env constructor's object, reward and success arguments for the task."""
-        task = get_task(self.env, self.task.name)
-        objects = ({"objects": task.object_types(self.num_objects)} if self.env == "playground"
-                   else {"num_blocks": self.num_objects})
-        return {**objects, "reward_form": self.task.reward_form,
-                "success_form": self.task.success_form}
+        return task_env_kwargs(self.env, self.task.name, self.num_objects,
+                               self.task.reward_form, self.task.success_form)
+
+
+def object_limit(env: str) -> int:
+    """The most objects (PLAYGROUND) or blocks (CONSTRUCTION) an env holds."""
+    return MAX_OBJECTS if env == "playground" else MAX_BLOCKS
+
+
+def task_env_kwargs(env: str, task: str, num_objects: int, reward_form: str,
+                    success_form: str) -> dict[str, Any]:
+    """A zero-shot task env's constructor arguments: its objects, reward and success forms."""
+    objects = ({"objects": get_task(env, task).object_types(num_objects)}
+               if env == "playground" else {"num_blocks": num_objects})
+    return {**objects, "reward_form": reward_form, "success_form": success_form}
+
+
+def _optional_fields(config: type) -> list[tuple[str, Any, Any]]:
+    """``config``'s fields as optional ones defaulting to ``None`` (for override sections)."""
+    hints = typing.get_type_hints(config)
+    return [(f.name, typing.Optional[hints[f.name]], field(default=None))  # noqa: UP045
+            for f in dataclasses.fields(config)]
+
+
+EvalPlannerSection = dataclasses.make_dataclass(
+    "EvalPlannerSection",
+    [*_optional_fields(ICEMConfig),
+     ("compile", bool, field(default=True)), ("matmul_dtype", str, field(default="float32"))],
+    namespace={"__doc__": (
+        "``evaluate.py``'s planner: each task's own values (the original configs, Table S4 "
+        "with ``profile=paper``); a field set here overrides it in every task.")},
+)
+
+
+@dataclass
+class EvaluateConfig:
+    """``evaluate.py``: free-play runs x checkpoints x tasks, to Tables S5/S6 and Fig. S10.
+
+    ``runs``: free-play run directories (or checkpoint files, ``pretrained:NAME``);
+    runs of one method (same policy and model) with different seeds are
+    its seeds. ``tasks``: task names of the runs' env, each optionally with
+    an object count (``push:6``; default: the task's own). ``iterations``:
+    the free-play iterations whose checkpoints are evaluated (``None``: all
+    of them). ``seed``: episode ``e`` uses seed ``seed + e`` (``None``: each
+    task's evaluation seed). ``forms``: ``published`` (the reward and
+    success forms behind the paper's numbers) or ``paper`` (its text).
+    ``workers``: parallel episode players; 1 (the default) plays in this
+    process, more run as Ray actors on ``ray.address`` (a local cluster by
+    default), each with ``worker_threads`` torch threads. Not the default
+    because Ray's own servers listen on every network interface.
+    """
+
+    runs: list[str] = MISSING
+    tasks: list[str] = MISSING
+    iterations: list[int] | None = None
+    episodes: int = 100
+    episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)
+    seed: int | None = None
+    forms: str = "published"
+    planner: Any = field(default_factory=EvalPlannerSection)
+    workers: int = 1
+    worker_threads: int = 1
+    device: str = "cpu"
+    ray: RaySection = field(default_factory=RaySection)
+    output_dir: str = "runs/evaluate/${now:%Y%m%d-%H%M%S}"
+
+    def __post_init__(self) -> None:
+        _require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play runs")
+        _require(self, len(self.tasks) > 0, "tasks", "a non-empty list such as [push, push:6]")
+        _at_least(self, 1, "episodes", "worker_threads")
+        _one_of(self, "forms", ("published", "paper"))
+        _require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+                 "device", "'cpu', 'cuda' or 'cuda:N'")
+        if self.seed is not None:
+            _at_least(self, 0, "seed")
+        if self.episode_length is not None:
+            _at_least(self, 1, "episode_length")
+        _at_least(self, 1, "workers")
+        _one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
+
+    @property
+    def planner_settings(self) -> dict[str, Any]:
+        """The :class:`ICEMConfig` fields set on the command line (``profile`` included)."""
+        return {f.name: getattr(self.planner, f.name) for f in dataclasses.fields(ICEMConfig)
+                if getattr(self.planner, f.name) is not None}
+
+
+def register_evaluate() -> None:
+    """Store ``evaluate.py``'s schema."""
+    ConfigStore.instance().store(name="evaluate_schema", node=OmegaConf.structured(EvaluateConfig))
 
 
 # ------------------------------------------------------- planner.profile
@@ -401,22 +489,25 @@ def named_keys(overrides: Iterable[str]) -> set[str]:
 def resolve_planner(cfg: RecipeConfig, task: Task, overrides: Iterable[str]) -> RecipeConfig:
     """``cfg`` with the planner settings for ``task`` after ``planner.profile``.
 
-    The config holds the task's paper values (Tables S3/S4). With
-    ``profile=original`` the task's original-code values replace them
+    The config holds the task's values under the default profile
+    (``original``, the original code's configs behind the published numbers).
+    With ``profile=paper`` the task's paper values (Tables S3/S4) replace them
     (``docs/deviations.md`` D4, D5, D23), except where the user set a value:
-    the planner keys the command line's ``overrides`` name (even to the paper
-    value) and the fields set to anything but the paper value (by
+    the planner keys the command line's ``overrides`` name (even to the
+    default value) and the fields set to anything but the default value (by
     ``budget=smoke``) keep the value set. A new run resolves its planner once,
     at start-up, so that ``config.yaml``, the hparams and the resume state hold
     the values that run; a resumed run keeps its saved planner.
     """
-    if cfg.planner.profile != "original":
+    default = task.planner_config()
+    if cfg.planner.profile == default.profile:
         return cfg
     named = named_keys(overrides)
-    paper, original = task.planner_config("paper"), task.planner_config("original")
+    chosen = task.planner_config(cfg.planner.profile)
     planner = cfg.planner.replace(**{
-        f.name: getattr(original, f.name) for f in dataclasses.fields(ICEMConfig)
-        if f"planner.{f.name}" not in named and getattr(cfg.planner, f.name) == getattr(paper, f.name)
+        f.name: getattr(chosen, f.name) for f in dataclasses.fields(ICEMConfig)
+        if f"planner.{f.name}" not in named
+        and getattr(cfg.planner, f.name) == getattr(default, f.name)
     })
     return dataclasses.replace(cfg, planner=planner)
 
@@ -492,7 +583,9 @@ def register_zero_shot() -> None:
                 continue
             task = get_task(env, name)
             cs.store(group="task", name=name, package="_global_", node={
-                "task": _node(TaskSection, name=name, env=env),
+                "task": _node(TaskSection, name=name, env=env,
+                              reward_form=task.published_reward_form,
+                              success_form=task.published_success_form),
                 "planner": dataclasses.asdict(task.planner_config()),
                 "num_objects": task.num_objects,
                 "seed": task.eval_seed,  # the paper's evaluation seed of the task

@@ -9,6 +9,7 @@ from the library's registry (``--cfg job`` prints them).
 
     python recipes/zero_shot.py env=construction task=stack checkpoint=RUN_DIR
     python recipes/zero_shot.py env=playground task=push checkpoint=RUN_DIR num_objects=6
+    python recipes/zero_shot.py env=playground task=push checkpoint=pretrained:playground
 """
 
 from __future__ import annotations
@@ -19,36 +20,22 @@ import utils
 
 # isort: split
 
+import dataclasses
 import json
-import math
 from pathlib import Path
 
 import configs
+import evaluation
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from ceeus_torchrl.metrics import episode_score
-from ceeus_torchrl.models import load_world_model
-from ceeus_torchrl.rewards import TaskReward
+from ceeus_torchrl.models import checkpoint_path
 from ceeus_torchrl.tasks import get_task
 
 # The schema and one task option per registered task, generated from the library.
 configs.register_zero_shot()
-
-
-def checkpoint_file(path: str) -> Path:
-    """A run directory means its latest world-model checkpoint."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoints" / "model_latest.pt"
-    if not path.is_file():
-        raise utils.ConfigError(
-            f"checkpoint={path} does not exist (give a run directory or a .pt file)"
-        )
-    return path
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
@@ -61,57 +48,46 @@ def main(raw: DictConfig) -> None:
     if cfg.video:
         utils.require_rendering("video=true")
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    if cfg.num_threads is not None:
-        torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
     utils.seed_everything(cfg.seed)
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
 
-    path = checkpoint_file(cfg.checkpoint)
-    try:  # refuses a corrupt file, a model of the other env, an MLP asked for a new count
-        model = load_world_model(path, map_location=device, env=cfg.env,
-                                 num_objects=cfg.num_objects)
+    # The episodes: episode e has seed cfg.seed + e, as in evaluate.py.
+    spec = evaluation.TaskSpec(cfg.env, cfg.task.name, cfg.num_objects,
+                               cfg.task.reward_form, cfg.task.success_form)
+    steps = cfg.task.episode_length or task.episode_length(cfg.num_objects)
+    try:  # a missing or corrupt file, a model of the other env, an MLP asked for a new count
+        path = checkpoint_path(cfg.checkpoint)
+        worker = evaluation.EpisodeWorker(
+            dataclasses.asdict(cfg.planner.icem()),
+            compile=cfg.planner.compile, matmul_dtype=cfg.planner.matmul_dtype,
+            device=str(device), threads=cfg.num_threads)
+        model = worker.model(str(path), spec)
     except ValueError as err:
         raise utils.ConfigError(f"checkpoint error: {err}") from None
-    extra = model.checkpoint_extra
-    model.eval()
+    episodes = [evaluation.Episode(str(path), model.config["class"], str(path), None,
+                                   model.checkpoint_extra.get("iteration"), spec, e,
+                                   cfg.seed + e, steps) for e in range(cfg.episodes)]
 
-    steps = cfg.task.episode_length
-    if steps is None:  # the task's own length for the object count
-        steps = task.episode_length(cfg.num_objects)
-    env = utils.make_env(cfg.env, cfg.task.name, device=device, seed=cfg.seed,
-                         max_episode_steps=steps, **cfg.env_kwargs())
-    # Per-member rewards: the planner reduces each member's trajectory over time
-    # before averaging over members (docs/method.md; matters for cost_along_trajectory=best).
-    reward = TaskReward.from_env(env, member_mean=False).to(device)
-    planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
-                                 seed=cfg.seed, compile=cfg.planner.compile,
-                                 matmul_dtype=cfg.planner.matmul_dtype)
-
-    scores, frames = [], []
+    frames = []
     def record(env_, td) -> None:  # the first video_steps frames of episode 0
         if len(frames) < cfg.video_steps:
             frames.append(env_.base_env.render())
 
-    for episode in tqdm(range(cfg.episodes), desc=f"zero-shot {cfg.task.name}"):
-        planner.reset()
-        rollout = env.rollout(steps, planner, break_when_any_done=False,
-                              callback=record if cfg.video and episode == 0 else None)
-        scores.append(episode_score(rollout["next", "success"].cpu(), task.scoring).item())
+    scores = [worker.play(e, callback=record if cfg.video and e.episode == 0 else None)["score"]
+              for e in tqdm(episodes, desc=f"zero-shot {cfg.task.name}")]
+    worker.close()
     if frames:
         utils.save_gif(frames, out_dir / f"{cfg.task.name}.gif")
-    env.close()
 
-    mean = sum(scores) / len(scores)
-    stderr = (
-        math.sqrt(sum((s - mean) ** 2 for s in scores) / (len(scores) - 1) / len(scores))
-        if len(scores) > 1 else 0.0
-    )
+    mean, stderr = evaluation.mean_stderr(scores)
     result = {
         "env": cfg.env, "task": cfg.task.name, "num_objects": cfg.num_objects,
         "episode_length": steps, "reward_form": cfg.task.reward_form,
+        "success_form": cfg.task.success_form, "planner_profile": cfg.planner.profile,
         "model": model.config["class"], "checkpoint": str(path),
-        "checkpoint_iteration": extra.get("iteration"), "episodes": len(scores),
+        "checkpoint_iteration": model.checkpoint_extra.get("iteration"),
+        "episodes": len(scores), "seeds": [e.seed for e in episodes],
         "scoring": task.scoring, "success_mean": mean, "success_stderr": stderr,
         "scores": scores,
     }

@@ -19,6 +19,7 @@ from ceeus_torchrl.envs import ConstructionEnv
 from ceeus_torchrl.envs.construction import ORIGINAL_GRIPPER_INIT, mat2euler
 from ceeus_torchrl.envs.fetch_assets import (
     BASE_BODIES_WITHOUT_CONTACT,
+    apply_mujoco2_semantics,
     construction_scene_xml,
     fetch_assets,
 )
@@ -151,27 +152,52 @@ def test_scene_assets_and_porting_fixes():
     assert env.data.geom_xpos[m.geom("table0").id][2] == pytest.approx(0.4)
     assert m.geom_size[m.geom("object0").id] == pytest.approx([0.025] * 3)
     assert m.body("object1").mass[0] == pytest.approx(2.0)
-    for body in BASE_BODIES_WITHOUT_CONTACT:
-        geoms = np.flatnonzero(m.geom_bodyid == m.body(body).id)
+
+
+def _base_geoms(model) -> list[np.ndarray]:
+    return [np.flatnonzero(model.geom_bodyid == model.body(body).id)
+            for body in BASE_BODIES_WITHOUT_CONTACT]
+
+
+def test_base_contacts_kept_by_default_and_removable():
+    """The below-table robot-base contacts are kept, as the original (D28), unless disabled."""
+    kept = ConstructionEnv(num_blocks=2, seed=0).model
+    for geoms in _base_geoms(kept):
+        assert len(geoms) and kept.geom_contype[geoms].any() and kept.geom_conaffinity[geoms].any()
+    removed = ConstructionEnv(num_blocks=2, seed=0, disable_base_contacts=True).model
+    for geoms in _base_geoms(removed):
         assert (
             len(geoms)
-            and not m.geom_contype[geoms].any()
-            and not m.geom_conaffinity[geoms].any()
+            and not removed.geom_contype[geoms].any()
+            and not removed.geom_conaffinity[geoms].any()
         )
+    # The other robot geoms keep their contacts either way.
+    gripper = np.flatnonzero(removed.geom_bodyid == removed.body("robot0:r_gripper_finger_link").id)
+    assert len(gripper) and removed.geom_contype[gripper].any()
+    # The porting function itself: kept by default, removed on request.
+    model = mujoco.MjModel.from_xml_string(construction_scene_xml(2))
+    apply_mujoco2_semantics(model)
+    assert all(model.geom_contype[g].any() for g in _base_geoms(model))
+    apply_mujoco2_semantics(model, disable_base_contacts=True)
+    assert not any(model.geom_contype[g].any() for g in _base_geoms(model))
 
 
 def test_one_time_setup_matches_reference():
     """The one-time setup puts the gripper and blocks where the original does."""
-    env = ConstructionEnv(num_blocks=4, seed=0)
-    # Hard-coded MuJoCo 2.0 value of the original, within 5 mm.
-    assert (
-        np.abs(env.initial_gripper_pos - np.array(ORIGINAL_GRIPPER_INIT)).max() < 5e-3
-    )
-    assert env.height_offset == pytest.approx(0.4245, abs=1e-3)
-    # With the below-table base contacts kept, the reference reproduction
+    env = ConstructionEnv(num_blocks=4, seed=0)  # base contacts kept, as the original
+    removed = ConstructionEnv(num_blocks=4, seed=0, disable_base_contacts=True)
+    # Hard-coded MuJoCo 2.0 value of the original, within 5 mm (either way).
+    for e in (env, removed):
+        assert (
+            np.abs(e.initial_gripper_pos - np.array(ORIGINAL_GRIPPER_INIT)).max() < 5e-3
+        )
+        assert e.height_offset == pytest.approx(0.4245, abs=1e-3)
+    # With the below-table base contacts kept (the default), the reference reproduction
     # (MuJoCo 4.0.1, plane table, unlimited arm joints) is matched to 1 mm.
+    assert env.initial_gripper_pos == pytest.approx([1.3439, 0.7491, 0.5325], abs=1e-3)
     full = ConstructionEnv(num_blocks=4, seed=0, disable_base_contacts=False)
-    assert full.initial_gripper_pos == pytest.approx([1.3439, 0.7491, 0.5325], abs=1e-3)
+    np.testing.assert_array_equal(full.initial_gripper_pos, env.initial_gripper_pos)
+    assert removed.initial_gripper_pos == pytest.approx([1.3419, 0.7491, 0.5348], abs=1e-3)
 
     def base_contacts(e):
         bodies = {e.model.body(b).id for b in BASE_BODIES_WITHOUT_CONTACT}
@@ -181,8 +207,8 @@ def test_one_time_setup_matches_reference():
             for c in e.data.contact[: e.data.ncon]
         )
 
-    env.reset(), full.reset()
-    assert base_contacts(env) == 0 and base_contacts(full) >= 10
+    env.reset(), removed.reset()
+    assert base_contacts(removed) == 0 and base_contacts(env) >= 10
 
 
 def test_reset_distribution():
@@ -554,10 +580,15 @@ def test_scripted_pick_and_place_reaches_the_goal():
 
 
 def test_scripted_stacking_of_two_blocks():
-    """A scripted controller stacks two blocks stably on most seeds."""
+    """A scripted controller stacks two blocks stably on most seeds.
+
+    Without the below-table base contacts: this controller's millimetre
+    tolerances were set for that scene (with them, the default, the block
+    sits higher in the grasp and the fingers reach the table first).
+    """
     solved = 0
     for seed in range(5):
-        env = ConstructionEnv(num_blocks=2, task="stack", seed=seed)
+        env = ConstructionEnv(num_blocks=2, task="stack", seed=seed, disable_base_contacts=True)
         td = env.reset()
         goal = env.goal
         td = _pick_and_place(env, td, 0, goal[0], release=True)
@@ -661,7 +692,11 @@ def test_simple_backend_same_interface_and_behaviour():
         env.observation_spec == fetch.observation_spec
         and env.action_spec == fetch.action_spec
     )
-    assert env.initial_gripper_pos == pytest.approx(fetch.initial_gripper_pos, abs=2e-3)
+    # SIMPLE_GRIPPER_START is the Fetch setup's without the base contacts (2.3 mm from
+    # the default's, which keeps them).
+    removed = ConstructionEnv(num_blocks=3, task="stack", seed=0, disable_base_contacts=True)
+    assert env.initial_gripper_pos == pytest.approx(removed.initial_gripper_pos, abs=2e-3)
+    assert env.initial_gripper_pos == pytest.approx(fetch.initial_gripper_pos, abs=3e-3)
     td = env.reset()
     assert td[OBJECTS_OBS].shape == (3, 12) and td[AGENT_OBS].shape == (10,)
     moves = []

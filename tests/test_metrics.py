@@ -54,15 +54,20 @@ def test_playground_move_threshold_is_strict():
 
 
 def test_playground_wall_check_position_vs_original():
-    """Wall time checks the agent position, or the original's velocity bug (D18)."""
+    """Wall time checks the original's velocity bug too by default (D18), or the position only."""
     agent = torch.zeros(3, 4)
     agent[0, 0] = 1.82  # at a wall
     agent[1, 3] = -1.79  # only a velocity near 1.8: the original's bug counts it
     objects = torch.zeros(3, 2, 6)
     data = _transitions(objects, objects.clone(), agent)
-    assert playground_interaction_metrics(data)["rel_wall_time"] == pytest.approx(1 / 3)
+    position = playground_interaction_metrics(data, wall_check="position")
+    assert position["rel_wall_time"] == pytest.approx(1 / 3)
     original = playground_interaction_metrics(data, wall_check="original")
     assert original["rel_wall_time"] == pytest.approx(2 / 3)
+    assert playground_interaction_metrics(data) == original  # the default: the published one
+    task = get_task("playground", "free_play")  # the task's metrics pass the switch on
+    assert task.interaction_metrics(None, data) == original
+    assert task.interaction_metrics(None, data, wall_check="position") == position
     with pytest.raises(ValueError, match="wall_check"):
         playground_interaction_metrics(data, wall_check="velocity")
 

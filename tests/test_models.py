@@ -92,7 +92,7 @@ def test_layer_norm_per_member_affine():
 
 def test_init_truncated_and_untruncated():
     torch.manual_seed(0)
-    w = ensemble_init_(torch.empty(E, 100, 400))
+    w = ensemble_init_(torch.empty(E, 100, 400), "truncated_normal")  # the paper's text
     std = 1 / (2 * 100**0.5)
     assert w.abs().max() <= 2 * std + 1e-7
     assert (
@@ -103,6 +103,26 @@ def test_init_truncated_and_untruncated():
     assert abs(w2.std().item() - std) < 0.02 * std
     with pytest.raises(ValueError, match="init"):
         ensemble_init_(torch.empty(E, 3, 3), "xavier")
+
+
+def test_default_init_is_the_original_untruncated():
+    """The default init is the original code's (behind the published numbers), everywhere."""
+    from ceeus_torchrl.models.layers import DEFAULT_INIT
+
+    assert DEFAULT_INIT == "original_untruncated"
+    torch.manual_seed(0)
+    default = ensemble_init_(torch.empty(E, 100, 400))
+    torch.manual_seed(0)
+    torch.testing.assert_close(
+        default, ensemble_init_(torch.empty(E, 100, 400), "original_untruncated")
+    )
+    for cls in (EnsembleLinear, EnsembleMLP, GNNEnsemble, GNNEnsembleNet, MLPEnsemble,
+                MLPEnsembleNet):
+        assert inspect.signature(cls).parameters["init"].default == DEFAULT_INIT, cls
+    assert GNNEnsemble(4, 6, 2, hidden=8).config["init"] == "original_untruncated"
+    assert MLPEnsemble(4, 6, 2, 3, hidden=8).config["init"] == "original_untruncated"
+    truncated = GNNEnsemble(4, 6, 2, hidden=8, init="truncated_normal")
+    assert truncated.config["init"] == "truncated_normal"
 
 
 def test_mlp_layer_structure():
@@ -490,7 +510,8 @@ def test_training_reports_missing_keys():
 
 def test_training_beats_no_change_baseline_synthetic():
     torch.manual_seed(0)
-    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=32)
+    # The 0.3 margin was set for this seed under the paper's truncated init.
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=32, init="truncated_normal")
     trainer = EnsembleTrainer(
         model, lr=3e-3, weight_decay=0.0, epochs=8, batch_size=125, seed=0
     )

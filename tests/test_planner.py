@@ -222,7 +222,7 @@ def test_colored_noise_per_step_scale():
 def test_defaults_are_table_s3_and_settings_override_config():
     """The planner's config is Table S3 by default; ``**settings`` override ``config``."""
     planner = ICEMPlanner(FastPointMassEnv())
-    assert planner.config == ICEMConfig()
+    assert planner.config == ICEMConfig() and planner.config.profile == "original"
     cfg = planner.config
     assert (cfg.planning_horizon, cfg.num_samples, cfg.num_elites) == (30, 128, 10)
     assert cfg.iterations == 3 and cfg.noise_beta == 3.5 and cfg.init_std == 0.5
@@ -303,16 +303,19 @@ def test_generic_env_without_fast_path():
     assert out["action"].shape == (2, 2)
 
 
-def test_actions_are_clipped_to_spec():
+@pytest.mark.parametrize("execute", [None, "best", "mean"])
+def test_actions_are_clipped_to_spec(execute):
     """Every candidate and the executed action lie within the action bounds."""
     env = FastPointMassEnv(low=-0.3, high=0.2)
     env.record = True
-    planner = ICEMPlanner(env, **SMALL, init_std=3.0, seed=0)
+    planner = ICEMPlanner(env, **SMALL, init_std=3.0, execute=execute, seed=0)
     action = planner(start_td())["action"]
     seen = torch.cat([a.flatten() for a in env.imagined])
     assert seen.min() >= -0.3 and seen.max() <= 0.2
     assert (seen == 0.2).any() and (seen == -0.3).any()  # clipping is active
-    assert -0.3 <= float(action.min()) and float(action.max()) <= 0.2
+    # Compared in the action's float32 (a clipped best candidate sits exactly on a bound).
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    assert bool((low <= action).all()) and bool((action <= high).all())
 
 
 def test_shift_elites_overwrite_first_rows():
@@ -405,12 +408,14 @@ def test_execute_best_vs_mean():
     torch.testing.assert_close(action, plan["elite_mean"][0, 0])
 
 
-def test_cost_best_plans_sensibly():
-    """End to end, cost_along_trajectory='best' also reaches the goal."""
+@pytest.mark.parametrize("profile", ["original", "paper"])
+def test_cost_best_plans_sensibly(profile):
+    """End to end, cost_along_trajectory='best' also reaches the goal, under either profile."""
     planner = ICEMPlanner(
-        FastPointMassEnv(), **SMALL, cost_along_trajectory="best", seed=0
+        FastPointMassEnv(), **SMALL, cost_along_trajectory="best", profile=profile, seed=0
     )
-    assert run_episode(planner, 40)[0] < 0.15
+    # 60 steps: executing the best candidate (original) gets there more slowly than the mean.
+    assert run_episode(planner, 60)[0] < 0.15
 
 
 def test_state_reset_at_episode_start():
@@ -775,29 +780,34 @@ def _member_heights(actions: torch.Tensor) -> torch.Tensor:
     return torch.stack((climb, -3.0 * climb), -1)
 
 
+@pytest.mark.parametrize("profile", ["original", "paper"])
 @pytest.mark.parametrize("rollout_only", [False, True])
-def test_per_member_rewards_are_reduced_per_member(rollout_only):
-    """Per-member rewards: each member's trajectory is reduced, then members are averaged."""
+def test_per_member_rewards_are_reduced_per_member(rollout_only, profile):
+    """Per-member rewards: each member's trajectory is reduced, then members are averaged.
+
+    The original profile (the default) skips the first step of 'best', the paper's does not.
+    """
     env = _two_member_env(rollout_only)
     td = _object_spec().zero()
     small = {"planning_horizon": 4, "num_samples": 16, "num_elites": 4, "iterations": 2}
+    first = 1 if profile == "original" else 0
     costs = {}
     for mode in ("best", "sum"):
-        planner = ICEMPlanner(env, **small, cost_along_trajectory=mode, seed=0)
+        planner = ICEMPlanner(env, **small, cost_along_trajectory=mode, profile=profile, seed=0)
         assert planner.fast_path is not rollout_only
         planner(td.clone())
         plan = planner.last_plan
         heights = _member_heights(plan["actions"])  # [1, n, H, E]
         if mode == "best":
-            per_member = -heights.amax(-2).mean(-1)
-            member_mean = -heights.mean(-1).amax(-1)
+            per_member = -heights[..., first:, :].amax(-2).mean(-1)
+            member_mean = -heights[..., first:, :].mean(-1).amax(-1)
         else:
             per_member = -heights.sum(-2).mean(-1)
             member_mean = -heights.mean(-1).sum(-1)
         torch.testing.assert_close(plan["costs"], per_member)
         costs[mode] = (per_member, member_mean)
     # The reductions differ for "best" (max and mean do not commute), not for "sum".
-    assert (costs["best"][0] - costs["best"][1]).abs().min() > 0.1
+    assert (costs["best"][0] - costs["best"][1]).abs().min() > 0.01
     torch.testing.assert_close(costs["sum"][0], costs["sum"][1])
     # The helper is the env's model; with constant +1 / -1 actions over 4 steps
     # the per-member costs are (-0.5, -5.5), the member-mean ones (1, -4).

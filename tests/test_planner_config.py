@@ -12,7 +12,7 @@ from ceeus_torchrl.tasks import get_task
 
 
 def test_defaults_are_table_s3():
-    """The defaults are Table S3's general settings."""
+    """The defaults are Table S3's general settings, under the original code's profile."""
     cfg = ICEMConfig()
     assert (cfg.planning_horizon, cfg.num_samples, cfg.num_elites, cfg.iterations) == (
         30, 128, 10, 3
@@ -20,11 +20,22 @@ def test_defaults_are_table_s3():
     assert (cfg.noise_beta, cfg.init_std, cfg.momentum) == (3.5, 0.5, 0.1)
     assert cfg.keep_elites and cfg.shift_elites and cfg.use_mean_actions
     assert cfg.fraction_elites_reused == 0.3 and cfg.num_reused == 3
-    assert cfg.cost_along_trajectory == "sum" and cfg.profile == "paper"
+    assert cfg.cost_along_trajectory == "sum" and cfg.profile == "original"
     assert cfg.shift_mean and cfg.shift_mode == "overwrite" and cfg.std_ddof == 1
     assert cfg.population_decay == 1.0 and cfg.noise_normalization == "original"
     assert None is cfg.execute is cfg.add_mean_sample is cfg.best_skip_first
     assert cfg.elite_std_over_ensemble_copies is None
+
+
+def test_default_profile_resolves_to_the_original_code():
+    """By default the switches resolve as the original code (the published numbers) does."""
+    cfg = ICEMConfig().resolved()
+    assert (cfg.execute, cfg.add_mean_sample, cfg.best_skip_first,
+            cfg.elite_std_over_ensemble_copies) == ("best", True, True, True)
+    assert ICEMConfig(use_mean_actions=False).resolved().add_mean_sample is False
+    paper = ICEMConfig(profile="paper").resolved()  # the paper's text stays reachable
+    assert (paper.execute, paper.add_mean_sample, paper.best_skip_first,
+            paper.elite_std_over_ensemble_copies) == ("mean", True, False, False)
 
 
 @pytest.mark.parametrize(
@@ -127,7 +138,10 @@ def test_cross_field_constraints_name_the_field():
         ICEMConfig(planning_horizon=1, cost_along_trajectory="best", profile="original")
     with pytest.raises(ValueError, match=r"ICEMConfig\.planning_horizon must be >= 2"):
         ICEMConfig(planning_horizon=1, cost_along_trajectory="best", best_skip_first=True)
-    ICEMConfig(planning_horizon=1, cost_along_trajectory="best")  # paper: no skip
+    with pytest.raises(ValueError, match=r"ICEMConfig\.planning_horizon must be >= 2"):
+        ICEMConfig(planning_horizon=1, cost_along_trajectory="best")  # default: original
+    ICEMConfig(planning_horizon=1, cost_along_trajectory="best", profile="paper")  # no skip
+    ICEMConfig(planning_horizon=1, cost_along_trajectory="best", best_skip_first=False)
     ICEMConfig(planning_horizon=1, profile="original")  # "sum": nothing skipped
 
 
@@ -153,12 +167,22 @@ def test_task_planner_configs_tables_s3_s4():
     assert get_task("construction", "throw").planner_config().noise_beta == 2.0
     pg = get_task("playground", "free_play").planner_config()
     assert not pg.keep_elites and not pg.shift_elites and pg.init_std == 0.8
+    # The default profile is the original code's (D4, D5, D23 applied) ...
     construction = get_task("construction", "free_play")
-    assert construction.planner_config().init_std == 0.5  # paper (D4)
+    assert construction.planner_config().init_std == 0.8
     assert construction.planner_config("original").init_std == 0.8
+    assert construction.planner_config().profile == "original"
+    assert not get_task("construction", "pick_and_place").planner_config().shift_elites
     assert not get_task("construction", "pick_and_place").planner_config("original").shift_elites
-    flip = get_task("construction", "flip").planner_config("original")
+    assert pg.fraction_elites_reused == 0.1
+    flip = get_task("construction", "flip").planner_config()
     assert flip.profile == "original" and flip.resolved().execute == "best"
+    # ... and the paper's values (Tables S3/S4) are one switch away.
+    paper = construction.planner_config("paper")
+    assert paper.init_std == 0.5 and paper.profile == "paper"
+    assert get_task("construction", "pick_and_place").planner_config("paper").shift_elites
+    assert get_task("playground", "free_play").planner_config("paper").fraction_elites_reused == 0.3
+    assert get_task("construction", "flip").planner_config("paper").resolved().execute == "best"
     assert get_task("construction", "flip").planner_config(num_samples=64).num_samples == 64
     with pytest.raises(ValueError, match="task"):
         get_task("construction", "dance")

@@ -1,7 +1,8 @@
 """Every ICEMConfig field, honoured end to end by ICEMPlanner.
 
 Each test sets a field to a non-default value on a planner and checks a
-behaviour that only that value produces, so a planner (or loop) that drops
+behaviour that only that value produces (the default profile is the original
+code's; the paper's is set explicitly where a test needs it), so a planner (or loop) that drops
 or ignores the field fails. The env is a state-free model env whose step
 reward is the first action coordinate (times a gain per ensemble member),
 so candidate costs are known in closed form; it records every batch of
@@ -338,15 +339,20 @@ def test_cost_along_trajectory_and_best_skip_first(fast, mode, skip):
 
 
 @pytest.mark.parametrize("fast", [True, False])
-def test_per_member_costs_reduce_each_member_first(fast):
-    """Per-member rewards: best step per member, then the member mean (not best member-mean step)."""
+@pytest.mark.parametrize("profile, skip", [(None, True), ("original", True), ("paper", False)])
+def test_per_member_costs_reduce_each_member_first(fast, profile, skip):
+    """Per-member rewards: best step per member, then the member mean (not best member-mean step).
+
+    The default (original) profile skips step 0 of 'best'; the paper's does not.
+    """
     gains = (1.0, -3.0)
     env = FastActionRewardEnv(gains) if fast else ActionRewardEnv(gains)
-    planner, _, _ = plan(env, cost_along_trajectory="best")
+    settings = {} if profile is None else {"profile": profile}
+    planner, _, _ = plan(env, cost_along_trajectory="best", **settings)
     pool = planner.last_plan
-    expected = _expected_costs(pool["actions"], "best", False, gains)
+    expected = _expected_costs(pool["actions"], "best", skip, gains)
     torch.testing.assert_close(pool["costs"], expected)
-    member_mean = -(-pool["actions"][..., 0]).amax(2)  # mean gain -1
+    member_mean = -(-pool["actions"][..., 1 if skip else 0 :, 0]).amax(2)  # mean gain -1
     assert (expected - member_mean).abs().min() > 1e-3
 
 
@@ -385,15 +391,31 @@ def test_use_mean_actions_by_profile(profile, use_mean):
     assert torch.equal(env.imagined[0][0, 0], torch.zeros(H, 2)) is mean_added
 
 
-def test_profile_original_defaults():
-    """profile='original' executes the best, skips step 0 of 'best' and uses ensemble copies."""
-    planner, _, (action,) = plan(profile="original", cost_along_trajectory="best")
+@pytest.mark.parametrize("profile", [None, "original"])
+def test_profile_original_defaults(profile):
+    """profile='original' (the default) executes the best, skips step 0 of 'best', uses copies."""
+    settings = {} if profile is None else {"profile": profile}
+    planner, _, (action,) = plan(cost_along_trajectory="best", **settings)
+    assert planner.config.profile == "original"
     _check_execution(planner, action, "best")
     pool = planner.last_plan
     torch.testing.assert_close(pool["costs"], _expected_costs(pool["actions"], "best", True))
-    plain, _ = _iteration_one_spread(ensemble_size=4)
-    original, _ = _iteration_one_spread(ensemble_size=4, profile="original", execute="mean")
+    plain, _ = _iteration_one_spread(ensemble_size=4, profile="paper")
+    original, _ = _iteration_one_spread(ensemble_size=4, execute="mean", **settings)
     torch.testing.assert_close(original, math.sqrt(4 * (K - 1) / (K * 4 - 1)) * plain)
     # Explicit switches win over the profile.
-    planner, _, (action,) = plan(profile="original", execute="mean")
+    planner, _, (action,) = plan(execute="mean", **settings)
     _check_execution(planner, action, "mean")
+
+
+def test_profile_paper_is_reachable():
+    """profile='paper' executes the elite mean, keeps step 0 of 'best', std over K elites."""
+    planner, _, (action,) = plan(profile="paper", cost_along_trajectory="best")
+    _check_execution(planner, action, "mean")
+    pool = planner.last_plan
+    torch.testing.assert_close(pool["costs"], _expected_costs(pool["actions"], "best", False))
+    paper, _ = _iteration_one_spread(ensemble_size=4, profile="paper")
+    plain, _ = _iteration_one_spread(ensemble_size=4, elite_std_over_ensemble_copies=False)
+    torch.testing.assert_close(paper, plain)
+    copies, _ = _iteration_one_spread(ensemble_size=4)  # the default: with copies
+    assert not torch.allclose(paper, copies)

@@ -1,4 +1,4 @@
-"""The recipes' Hydra structured configs: paper defaults from the library, checked keys and values."""
+"""The recipes' Hydra structured configs: published defaults from the library, checked keys and values."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def _planner(section) -> dict:
     return fields
 
 
-# ------------------------------------------------------------- paper values
+# ------------------------------------------------- paper and original values
 @pytest.mark.parametrize("env", ["playground", "construction"])
 def test_free_play_defaults_come_from_the_registry(env):
     cfg = _load("cee_us", f"env={env}")
@@ -65,11 +65,12 @@ def test_free_play_defaults_come_from_the_registry(env):
 
 @pytest.mark.parametrize(
     "env,steps,episodes,iterations,hidden,lr,wd,init_std",
+    # init_std: the original code's (D4 for CONSTRUCTION; the paper's Table S4 says 0.5)
     [("playground", 200, 10, 250, 64, 1e-4, 5e-5, 0.8),
-     ("construction", 100, 20, 300, 128, 1e-5, 1e-3, 0.5)],
+     ("construction", 100, 20, 300, 128, 1e-5, 1e-3, 0.8)],
 )
-def test_free_play_defaults_are_the_papers(env, steps, episodes, iterations, hidden, lr, wd,
-                                           init_std):
+def test_free_play_defaults_are_the_published_runs(env, steps, episodes, iterations, hidden, lr,
+                                                   wd, init_std):
     cfg = _load("cee_us", f"env={env}")
     assert (cfg.env.episode_length, cfg.env.episodes_per_iteration) == (steps, episodes)
     assert cfg.env.episode_length * cfg.env.episodes_per_iteration == 2000
@@ -82,6 +83,11 @@ def test_free_play_defaults_are_the_papers(env, steps, episodes, iterations, hid
     assert (p.planning_horizon, p.num_samples, p.num_elites, p.iterations) == (30, 128, 10, 3)
     assert (p.noise_beta, p.init_std, p.momentum) == (3.5, init_std, 0.1)
     assert cfg.checkpoint_every == 25 and p.compile
+
+
+def test_free_play_wall_check_defaults_to_the_original():
+    assert _load("cee_us", "env=playground").wall_check == "original"  # D18, as published
+    assert _load("cee_us", "env=playground", "wall_check=position").wall_check == "position"
 
 
 def test_playground_env_holds_one_object_of_each_type():
@@ -163,14 +169,34 @@ def test_zero_shot_table_s4_values():
 
 def test_zero_shot_env_arguments_come_from_the_task():
     push = _load("zero_shot", "task=push", "checkpoint=x", "num_objects=6",
-                 "task.success_form=original")
+                 "task.reward_form=paper")
     assert push.env_kwargs() == {
         "objects": get_task("playground", "push").object_types(6),  # the push6 mix
         "reward_form": "paper", "success_form": "original",
     }
     assert push.env_kwargs()["objects"].count("pyramid") == 2
     stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3")
+    assert stack.env_kwargs() == {"num_blocks": 3, "reward_form": "original",
+                                  "success_form": "paper"}
+    stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3",
+                  "task.reward_form=paper")
     assert stack.env_kwargs() == {"num_blocks": 3, "reward_form": "paper", "success_form": "paper"}
+
+
+def test_zero_shot_forms_default_to_the_published_ones():
+    """Each task option defaults to the forms behind the published numbers (the original's)."""
+    push = _load("zero_shot", "task=push", "checkpoint=x").task
+    assert (push.reward_form, push.success_form) == ("original", "original")
+    stack = _load("zero_shot", "task=stack", "checkpoint=x").task
+    assert (stack.reward_form, stack.success_form) == ("original", "paper")  # no original success
+    paper = _load("zero_shot", "task=push", "checkpoint=x", "task.reward_form=paper",
+                  "task.success_form=paper").task
+    assert (paper.reward_form, paper.success_form) == ("paper", "paper")
+    for env, name in ZERO_SHOT_TASKS:
+        task = get_task(env, name)
+        section = _load("zero_shot", f"env={env}", f"task={name}", "checkpoint=x").task
+        assert (section.reward_form, section.success_form) == (
+            task.published_reward_form, task.published_success_form), name
 
 
 # ------------------------------------------------------- planner.profile
@@ -179,36 +205,53 @@ def _resolved(recipe: str, task, *overrides: str):
     return configs.resolve_planner(cfg, task, overrides).planner
 
 
-def test_original_profile_takes_the_tasks_original_values_unless_set():
+def test_default_profile_holds_the_tasks_original_values():
     construction = get_task("construction", "free_play")
-    resolved = _resolved("cee_us", construction, "planner.profile=original")
-    assert (resolved.profile, resolved.init_std) == ("original", 0.8)  # D4
-    assert _resolved("cee_us", construction, "planner.profile=original",
-                     "planner.init_std=0.6").init_std == 0.6
-    assert _resolved("cee_us", construction).init_std == 0.5
-    smoke = _resolved("cee_us", construction, "planner.profile=original", "budget=smoke")
-    assert (smoke.planning_horizon, smoke.num_samples, smoke.init_std) == (5, 16, 0.8)
-    playground = _resolved("cee_us", get_task("playground", "free_play"), "env=playground",
-                           "planner.profile=original")
+    assert _load("cee_us", "env=construction").planner.profile == "original"
+    default = _resolved("cee_us", construction)
+    assert (default.profile, default.init_std) == ("original", 0.8)  # D4
+    explicit = _resolved("cee_us", construction, "planner.profile=original")
+    assert (explicit.profile, explicit.init_std) == ("original", 0.8)
+    playground = _resolved("cee_us", get_task("playground", "free_play"), "env=playground")
     assert playground.fraction_elites_reused == 0.1  # D23
     pick = get_task("construction", "pick_and_place")
+    assert not _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x").shift_elites
     assert not _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x",
                          "planner.profile=original").shift_elites  # D5
-    assert _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x").shift_elites
 
 
-def test_original_profile_keeps_values_named_on_the_command_line_even_the_papers():
+def test_paper_profile_takes_the_tasks_paper_values_unless_set():
     construction = get_task("construction", "free_play")
-    for named in ("planner.init_std=0.5", "++planner.init_std=0.5"):
-        resolved = _resolved("cee_us", construction, "env=construction",
-                             "planner.profile=original", named)
-        assert (resolved.profile, resolved.init_std) == ("original", 0.5), named
+    resolved = _resolved("cee_us", construction, "planner.profile=paper")
+    assert (resolved.profile, resolved.init_std) == ("paper", 0.5)  # Table S4 (D4)
+    assert _planner(resolved) == dataclasses.asdict(construction.planner_config("paper"))
+    assert _resolved("cee_us", construction, "planner.profile=paper",
+                     "planner.init_std=0.6").init_std == 0.6
+    # The values budget=smoke changed are kept; the rest take the paper's.
+    smoke = _resolved("cee_us", construction, "planner.profile=paper", "budget=smoke")
+    assert (smoke.planning_horizon, smoke.num_samples, smoke.num_elites, smoke.init_std) == (
+        5, 16, 4, 0.5)
+    assert (smoke.profile, smoke.compile) == ("paper", False)
+    playground = _resolved("cee_us", get_task("playground", "free_play"), "env=playground",
+                           "planner.profile=paper")
+    assert playground.fraction_elites_reused == 0.3  # D23: Table S3's
     pick = get_task("construction", "pick_and_place")
     assert _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x",
-                     "planner.profile=original", "planner.shift_elites=true").shift_elites
+                     "planner.profile=paper").shift_elites  # D5: the paper's
+
+
+def test_paper_profile_keeps_values_named_on_the_command_line_even_the_originals():
+    construction = get_task("construction", "free_play")
+    for named in ("planner.init_std=0.8", "++planner.init_std=0.8"):
+        resolved = _resolved("cee_us", construction, "env=construction",
+                             "planner.profile=paper", named)
+        assert (resolved.profile, resolved.init_std) == ("paper", 0.8), named
+    pick = get_task("construction", "pick_and_place")
+    assert not _resolved("zero_shot", pick, "task=pick_and_place", "checkpoint=x",
+                         "planner.profile=paper", "planner.shift_elites=false").shift_elites
     # A key of another section that merely ends like a planner field changes nothing.
-    assert _resolved("cee_us", construction, "planner.profile=original",
-                     "model.train.epochs=3").init_std == 0.8
+    assert _resolved("cee_us", construction, "planner.profile=paper",
+                     "model.train.epochs=3").init_std == 0.5
 
 
 # ------------------------------------------------------------ bad values
@@ -353,14 +396,14 @@ def test_resumed_config_keeps_the_runs_settings():
 
 def test_a_new_run_saves_its_planner_resolved_and_a_resumed_run_keeps_it():
     # What config.yaml, the hparams and the resume state are written from.
-    assert _new_run("env=construction", "planner.profile=original").planner.init_std == 0.8
-    assert _new_run("env=construction").planner.init_std == 0.5
-    # The explicit paper value of the original command line survives the resume: the saved
+    assert _new_run("env=construction", "planner.profile=paper").planner.init_std == 0.5
+    assert _new_run("env=construction").planner.init_std == 0.8
+    # The explicit original value of the paper command line survives the resume: the saved
     # planner is the run's, not resolved again.
-    explicit = ("env=construction", "budget=smoke", "planner.profile=original",
-                "planner.init_std=0.5")
+    explicit = ("env=construction", "budget=smoke", "planner.profile=paper",
+                "planner.init_std=0.8")
     saved = _new_run(*explicit)
-    assert saved.planner.init_std == 0.5
+    assert (saved.planner.profile, saved.planner.init_std) == ("paper", 0.8)
     for command_line in (["output_dir=x"], [*explicit, "output_dir=x"]):
         resumed = _resume(saved, *command_line)
         assert resumed.planner == saved.planner, command_line
@@ -368,7 +411,7 @@ def test_a_new_run_saves_its_planner_resolved_and_a_resumed_run_keeps_it():
 
 def test_resume_accepts_group_options_that_compose_to_the_runs_settings():
     for original in (["env=playground", "budget=smoke"],
-                     ["env=construction", "budget=smoke", "planner.profile=original"],
+                     ["env=construction", "budget=smoke", "planner.profile=paper"],
                      ["env=playground", "model=mlp", "seed=2"]):
         saved = _new_run(*original)
         resumed = _resume(saved, *original, "output_dir=x", "logger=tensorboard")

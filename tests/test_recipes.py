@@ -120,15 +120,16 @@ def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
 @pytest.mark.slow
 def test_free_play_and_zero_shot_construction(tmp_path: Path):
     run = tmp_path / "run"
-    free_play(run, "construction", "planner.profile=original")
+    free_play(run, "construction", "planner.profile=paper")
     rows = (run / "logs" / "scalars" / "interaction" / "rel_air_time.csv").read_text()
     assert len(rows.splitlines()) == 2
-    # config.yaml and the resume state hold the planner that ran (D4: the original's 0.8),
-    # and so does a resumed run of the same command line.
-    assert "init_std: 0.8" in (run / "config.yaml").read_text()
-    assert load_state(run / "resume" / "state.pt")["config"]["planner"]["init_std"] == 0.8
-    free_play(run, "construction", "planner.profile=original")
-    assert "init_std: 0.8" in (run / "config.yaml").read_text()
+    # config.yaml and the resume state hold the planner that ran (D4: the paper's 0.5, not
+    # the default original 0.8), and so does a resumed run of the same command line.
+    assert "init_std: 0.5" in (run / "config.yaml").read_text()
+    assert "profile: paper" in (run / "config.yaml").read_text()
+    assert load_state(run / "resume" / "state.pt")["config"]["planner"]["init_std"] == 0.5
+    free_play(run, "construction", "planner.profile=paper")
+    assert "init_std: 0.5" in (run / "config.yaml").read_text()
     out = tmp_path / "zs"
     run_recipe("zero_shot.py", "env=construction", "task=stack", f"checkpoint={run}",
                "episodes=1", "task.episode_length=3", "planner.planning_horizon=3",

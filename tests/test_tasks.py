@@ -683,12 +683,16 @@ _PLANNER = {
 
 @pytest.mark.parametrize(("env", "task"), list(_PLANNER))
 def test_planner_config_per_profile(env, task):
-    """planner_config("paper"/"original") is Table S3 with the task's Table S4 / original values."""
+    """planner_config("paper"/"original") is Table S3 with the task's Table S4 / original values.
+
+    The default is the original profile (the published numbers' settings).
+    """
     paper, original = _PLANNER[(env, task)]
     t = get_task(env, task)
-    assert t.planner_config() == ICEMConfig(**paper)
-    assert t.planner_config("paper") == ICEMConfig(**paper)
+    assert t.planner_config() == ICEMConfig(profile="original", **original)
+    assert t.planner_config() == ICEMConfig(**original)  # ICEMConfig's default profile too
     assert t.planner_config("original") == ICEMConfig(profile="original", **original)
+    assert t.planner_config("paper") == ICEMConfig(profile="paper", **paper)
 
 
 def test_planner_config_spot_values_and_overrides():
@@ -704,14 +708,18 @@ def test_planner_config_spot_values_and_overrides():
         cfg = get_task("construction", name).planner_config()
         assert (cfg.use_mean_actions, cfg.cost_along_trajectory) == (False, "best")
         assert cfg.resolved().execute == "best"
+    assert cfp.planner_config().init_std == 0.8  # the default: the original's
     pnp = get_task("construction", "pick_and_place")
     assert pnp.planner_config().cost_along_trajectory == "best"
-    assert pnp.planner_config().shift_elites and not pnp.planner_config("original").shift_elites
+    assert not pnp.planner_config().shift_elites and not pnp.planner_config("original").shift_elites
+    assert pnp.planner_config("paper").shift_elites
     throw = get_task("construction", "throw").planner_config()
     assert (throw.planning_horizon, throw.noise_beta) == (35, 2.0)
     assert not get_task("construction", "flip").planner_config().use_mean_actions
     over = get_task("playground", "push").planner_config("original", planning_horizon=12)
     assert (over.planning_horizon, over.init_std, over.profile) == (12, 0.8, "original")
+    over = get_task("playground", "push").planner_config("paper", planning_horizon=12)
+    assert (over.planning_horizon, over.init_std, over.profile) == (12, 0.8, "paper")
     with pytest.raises(ValueError, match="unknown profile"):
         get_task("playground", "push").planner_config("fast")
 

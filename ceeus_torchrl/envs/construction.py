@@ -117,7 +117,8 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             CONSTRUCTION tasks have only ``"paper"``).
         stable_steps: stacking success needs all blocks in place on more than
             this many consecutive steps (the original's ``stable_T`` = 5).
-        disable_base_contacts: remove the meaningless robot-base/table contacts.
+        disable_base_contacts: remove the meaningless robot-base/table contacts
+            (default: kept, as in the original, docs/deviations.md D28).
         backend: ``"fetch"`` (the gymnasium-robotics Fetch robot) or
             ``"simple"`` (a dependency-free mocap gripper with Fetch's finger
             parameters and the same names, docs/deviations.md D26; no arm, so
@@ -158,7 +159,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         reward_form: str = "paper",
         success_form: str = "paper",
         stable_steps: int = 5,
-        disable_base_contacts: bool = True,
+        disable_base_contacts: bool = False,
         backend: str = "fetch",
         device: torch.device | str | None = None,
     ) -> None:

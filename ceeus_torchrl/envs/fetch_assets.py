@@ -242,7 +242,8 @@ def construction_scene_xml(
 
 
 SIMPLE_GRIPPER_START = (1.3419, 0.7491, 0.5548)
-"""Initial ``gripper_link`` position of the simple backend (the Fetch setup's)."""
+"""Initial ``gripper_link`` position of the simple backend: the Fetch setup's with the
+robot-base contacts removed (2.3 mm from the default Fetch setup, which keeps them)."""
 
 
 def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
@@ -320,7 +321,7 @@ def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
 
 
 def apply_mujoco2_semantics(
-    model: mujoco.MjModel, *, disable_base_contacts: bool = True
+    model: mujoco.MjModel, *, disable_base_contacts: bool = False
 ) -> None:
     """Apply the MuJoCo 2.0 -> 4.x porting fixes to a compiled Fetch model, in place.
 
@@ -336,7 +337,8 @@ def apply_mujoco2_semantics(
 
     Args:
         model: the compiled scene model.
-        disable_base_contacts: remove the below-table robot contacts.
+        disable_base_contacts: remove the below-table robot contacts (default:
+            kept, as in the original).
     """
     for j in range(model.njnt):
         name = model.joint(j).name

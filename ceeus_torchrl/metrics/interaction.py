@@ -38,7 +38,7 @@ def _fraction(mask: torch.Tensor) -> float:
 def playground_interaction_metrics(
     transitions: TensorDictBase,
     *,
-    wall_check: Literal["position", "original"] = "position",
+    wall_check: Literal["position", "original"] = "original",
 ) -> dict[str, float]:
     """Interaction metrics of PLAYGROUND free play.
 

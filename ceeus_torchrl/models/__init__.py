@@ -6,7 +6,9 @@ from ceeus_torchrl.models._base import EnsembleWorldModel
 from ceeus_torchrl.models.checkpoint import (
     atomic_torch_save,
     build_world_model,
+    checkpoint_path,
     load_world_model,
+    pretrained_names,
     save_world_model,
 )
 from ceeus_torchrl.models.gnn import GNNEnsemble, GNNEnsembleNet
@@ -44,9 +46,11 @@ __all__: list[str] = [
     "Transitions",
     "atomic_torch_save",
     "build_world_model",
+    "checkpoint_path",
     "ensemble_init_",
     "load_world_model",
     "off_diagonal",
+    "pretrained_names",
     "read_transitions",
     "save_world_model",
     "training_preset",

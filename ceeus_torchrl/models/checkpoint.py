@@ -15,9 +15,19 @@ from ceeus_torchrl.models.gnn import GNNEnsemble
 from ceeus_torchrl.models.mlp import MLPEnsemble
 from ceeus_torchrl.models.training import EnsembleTrainer
 
-__all__ = ["atomic_torch_save", "build_world_model", "load_world_model", "save_world_model"]
+__all__ = [
+    "atomic_torch_save",
+    "build_world_model",
+    "checkpoint_path",
+    "load_world_model",
+    "pretrained_names",
+    "save_world_model",
+]
 
 FORMAT = "ceeus_torchrl.world_model/1"
+PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
+"""The world models shipped in the package (``pretrained:NAME``; docs/pretrained.md)."""
+PRETRAINED_PREFIX = "pretrained:"
 _CLASSES = {"GNNEnsemble": GNNEnsemble, "MLPEnsemble": MLPEnsemble}
 
 
@@ -93,6 +103,51 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def pretrained_names() -> list[str]:
+    """The names of the shipped world models (``pretrained:NAME``).
+
+    Examples:
+        >>> "playground" in pretrained_names()
+        True
+    """
+    return sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
+
+
+def checkpoint_path(spec: str | os.PathLike) -> Path:
+    """The checkpoint file that ``spec`` names.
+
+    Args:
+        spec: ``pretrained:NAME`` (a world model shipped in the package), a
+            free-play run directory (its ``checkpoints/model_latest.pt``) or a
+            checkpoint file.
+
+    Returns:
+        The file's path.
+
+    Raises:
+        ValueError: naming ``spec`` when no such model, run or file exists.
+
+    Examples:
+        >>> checkpoint_path("pretrained:playground").name
+        'playground.pt'
+    """
+    text = os.fspath(spec)
+    if text.startswith(PRETRAINED_PREFIX):
+        name = text[len(PRETRAINED_PREFIX):]
+        path = PRETRAINED_DIR / f"{name}.pt"
+        if not path.is_file():
+            raise ValueError(f"no pretrained model {name!r}; shipped: "
+                             + ", ".join(pretrained_names()))
+        return path
+    path = Path(text)
+    if path.is_dir():
+        path = path / "checkpoints" / "model_latest.pt"
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist (give a run directory, a .pt file or "
+                         f"{PRETRAINED_PREFIX}NAME)")
+    return path
+
+
 def load_world_model(
     path: str | os.PathLike,
     model: GNNEnsemble | MLPEnsemble | None = None,
@@ -105,7 +160,8 @@ def load_world_model(
     """Load a checkpoint written by :func:`save_world_model`, checking what it is for.
 
     Args:
-        path: the checkpoint file.
+        path: the checkpoint file, a free-play run directory or
+            ``pretrained:NAME`` (see :func:`checkpoint_path`).
         model: a model to load into; its architecture must match the saved one
             (``ValueError`` naming the differing fields otherwise). ``None``
             builds one from the saved config.
@@ -123,6 +179,7 @@ def load_world_model(
     Raises:
         ValueError: on a corrupt or foreign file, or a model unfit for ``env`` / ``num_objects``.
     """
+    path = checkpoint_path(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file

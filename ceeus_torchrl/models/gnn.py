@@ -16,7 +16,12 @@ from torch import nn
 
 from ceeus_torchrl.models._base import EnsembleDynamicsNet, EnsembleWorldModel
 from ceeus_torchrl.models.gnn_inference import PreparedWeights, inference_core
-from ceeus_torchrl.models.layers import EnsembleMLP, add_bias_bmm, off_diagonal
+from ceeus_torchrl.models.layers import (
+    DEFAULT_INIT,
+    EnsembleMLP,
+    add_bias_bmm,
+    off_diagonal,
+)
 
 __all__ = ["GNNEnsemble", "GNNEnsembleNet"]
 
@@ -66,7 +71,7 @@ class GNNEnsembleNet(EnsembleDynamicsNet):
         ensemble_size: int = 5,
         message_passing_rounds: int = 1,
         *,
-        init: str = "truncated_normal",
+        init: str = DEFAULT_INIT,
         layer_norm_eps: float = 1e-5,
         normalizer_count_init: int = 0,
         normalizer_ddof: int = 0,
@@ -263,7 +268,7 @@ class GNNEnsemble(EnsembleWorldModel):
         num_layers: hidden layers per MLP (``Linear -> LayerNorm -> ReLU``).
         ensemble_size: number of members ``E``.
         message_passing_rounds: rounds of message passing (paper: 1).
-        init: ``"truncated_normal"`` (paper) or ``"original_untruncated"``.
+        init: ``"original_untruncated"`` (the original, default) or ``"truncated_normal"`` (paper).
         layer_norm_eps: LayerNorm epsilon.
         normalizer_count_init: phantom zero samples of the normalisers
             (``1`` reproduces the original PLAYGROUND statistics).

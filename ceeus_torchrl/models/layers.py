@@ -27,17 +27,19 @@ __all__ = [
 
 INIT_MODES = ("truncated_normal", "original_untruncated")
 """Weight initialisations: a real truncated normal, or the original's untruncated one."""
+DEFAULT_INIT = "original_untruncated"
+"""The original code's initialisation, behind the published numbers (docs/deviations.md D10)."""
 
 
 def ensemble_init_(
-    weight: torch.Tensor, init: str = "truncated_normal"
+    weight: torch.Tensor, init: str = DEFAULT_INIT
 ) -> torch.Tensor:
     """Initialise an ensemble weight ``[E, in, out]`` in place.
 
     Each member gets ``N(0, s^2)`` with ``s = 1 / (2 sqrt(fan_in))``.
-    ``"truncated_normal"`` (default, the paper) redraws values beyond ``2 s``;
-    ``"original_untruncated"`` reproduces the original code, whose truncation
-    never took effect (docs/deviations.md D10).
+    ``"truncated_normal"`` (the paper) redraws values beyond ``2 s``;
+    ``"original_untruncated"`` (the default) reproduces the original code, whose
+    truncation never took effect (docs/deviations.md D10).
 
     Args:
         weight: tensor of shape ``[E, fan_in, fan_out]``.
@@ -131,7 +133,7 @@ class EnsembleLinear(nn.Module):
         ensemble_size: int,
         *,
         bias: bool = True,
-        init: str = "truncated_normal",
+        init: str = DEFAULT_INIT,
     ) -> None:
         super().__init__()
         self.in_features = int(in_features)
@@ -283,7 +285,7 @@ class EnsembleMLP(nn.Module):
         ensemble_size: int = 5,
         activation: str = "relu",
         layer_norm: bool = True,
-        init: str = "truncated_normal",
+        init: str = DEFAULT_INIT,
         layer_norm_eps: float = 1e-5,
     ) -> None:
         super().__init__()

@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 import torch
 
 from ceeus_torchrl.models._base import EnsembleDynamicsNet, EnsembleWorldModel
-from ceeus_torchrl.models.layers import EnsembleMLP
+from ceeus_torchrl.models.layers import DEFAULT_INIT, EnsembleMLP
 
 __all__ = ["MLPEnsemble", "MLPEnsembleNet"]
 
@@ -45,7 +45,7 @@ class MLPEnsembleNet(EnsembleDynamicsNet):
         *,
         activation: str = "silu",
         layer_norm: bool = False,
-        init: str = "truncated_normal",
+        init: str = DEFAULT_INIT,
         normalizer_count_init: int = 0,
         normalizer_ddof: int = 0,
     ) -> None:
@@ -136,7 +136,7 @@ class MLPEnsemble(EnsembleWorldModel):
         ensemble_size: number of members ``E``.
         activation: hidden activation (``"silu"``, ``"relu"`` or ``"tanh"``).
         layer_norm: LayerNorm in the hidden layers (paper: no).
-        init: ``"truncated_normal"`` (paper) or ``"original_untruncated"``.
+        init: ``"original_untruncated"`` (the original, default) or ``"truncated_normal"`` (paper).
         normalizer_count_init: phantom zero samples of the normalisers.
         normalizer_ddof: std ddof of the normalisers.
 

@@ -52,7 +52,8 @@ class ICEMConfig:
             only when set.
         cost_along_trajectory: ``"sum"`` of the rewards over the horizon, or
             ``"best"``, the best single step.
-        profile: ``"paper"`` or ``"original"``: the defaults of ``execute``,
+        profile: ``"original"`` (the default: the original code, behind the
+            published numbers) or ``"paper"`` (the paper's text): the defaults of ``execute``,
             ``add_mean_sample``, ``best_skip_first`` and
             ``elite_std_over_ensemble_copies`` (and, through the task
             registry, the task values of docs/deviations.md D4, D5, D23).
@@ -79,9 +80,9 @@ class ICEMConfig:
     Examples:
         >>> cfg = ICEMConfig(planning_horizon=40, init_std=0.8)
         >>> cfg.num_reused, cfg.resolved().execute
-        (3, 'mean')
-        >>> ICEMConfig(profile="original").resolved().execute
-        'best'
+        (3, 'best')
+        >>> ICEMConfig(profile="paper").resolved().execute
+        'mean'
         >>> ICEMConfig(init_std=0)
         Traceback (most recent call last):
         ...
@@ -100,7 +101,7 @@ class ICEMConfig:
     fraction_elites_reused: float = 0.3
     use_mean_actions: bool = True
     cost_along_trajectory: str = "sum"
-    profile: str = "paper"
+    profile: str = "original"
     execute: str | None = None
     add_mean_sample: bool | None = None
     best_skip_first: bool | None = None

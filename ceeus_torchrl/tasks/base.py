@@ -95,12 +95,23 @@ class Task:
         """Episode length for ``num_objects`` objects (the task's own rule)."""
         return self.episode_steps
 
-    def planner_config(self, profile: str = "paper", **overrides: Any) -> ICEMConfig:
+    @property
+    def published_reward_form(self) -> str:
+        """The reward form behind the published numbers: the original code's, where the task has one."""
+        return "original" if "original" in self.reward_forms else "paper"
+
+    @property
+    def published_success_form(self) -> str:
+        """The success form behind the published numbers: the original code's, where the task has one."""
+        return "original" if "original" in self.success_forms else "paper"
+
+    def planner_config(self, profile: str = "original", **overrides: Any) -> ICEMConfig:
         """The task's planner settings under ``profile``, with ``overrides`` applied.
 
         Args:
-            profile: ``"paper"`` (Tables S3/S4) or ``"original"`` (the original
-                code's configs; also sets ``ICEMConfig.profile``).
+            profile: ``"original"`` (the default: the original code's configs,
+                behind the published numbers; also sets ``ICEMConfig.profile``)
+                or ``"paper"`` (Tables S3/S4).
             **overrides: any :class:`ICEMConfig` field.
 
         Returns:
@@ -196,7 +207,7 @@ class FreePlayTask(Task):
     iterations: ClassVar[int]
 
     def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "position"
+        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
     ) -> dict[str, float]:
         """How the agent interacted with the objects in ``transitions`` (fractions of steps)."""
         raise NotImplementedError

@@ -34,7 +34,7 @@ class ConstructionFreePlay(FreePlayTask):
     planner_original = {"init_std": 0.8}
 
     def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "position"
+        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
     ) -> dict[str, float]:
         """Blocks moved, lifted and flipped (``wall_check`` is PLAYGROUND's and unused here)."""
         from ceeus_torchrl.metrics import construction_interaction_metrics

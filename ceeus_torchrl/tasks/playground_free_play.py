@@ -34,7 +34,7 @@ class PlaygroundFreePlay(FreePlayTask):
     planner_original = {"fraction_elites_reused": 0.1}
 
     def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "position"
+        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
     ) -> dict[str, float]:
         """Objects moved and time at the walls (``wall_check``: docs/deviations.md D18)."""
         from ceeus_torchrl.metrics import playground_interaction_metrics

@@ -1,0 +1,143 @@
+"""Zero-shot evaluation of free-play runs: the paper's Tables S5/S6 and Fig. S10, top to bottom.
+
+Every checkpoint of every given free-play run (or a chosen subset of
+iterations) plays every given task and object count with its planner (the
+original configs by default, Table S4 with ``planner.profile=paper``).
+Episodes are independent; with more than one worker they run on Ray actors
+(a local cluster on 127.0.0.1 unless ``ray.address`` names one), each of
+which reads every checkpoint once. Each finished episode is appended to
+``episodes.jsonl`` at once, so a killed evaluation, run again with the same
+``output_dir``, plays only the episodes it had not finished. Writes
+``results.json``, ``results.md`` (a row per task, a column per method: mean
+± standard error across seeds; then the runs' free-play interaction
+metrics), ``success_curves.png`` (success against free-play iteration, a
+line per method) and ``interaction_metrics.png``. The config is
+``configs.EvaluateConfig``.
+
+    python recipes/evaluate.py runs=[runs/cee_us/a,runs/cee_us/b] tasks=[push,push:6]
+    python recipes/evaluate.py runs=[RUN] tasks=[stack:2,stack:3] iterations=[100,300] episodes=20
+    python recipes/evaluate.py output_dir=runs/evaluate/x runs=[RUN] tasks=[push]  # resumes x
+"""
+
+from __future__ import annotations
+
+# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
+# when it is imported (torchrl imports it).
+import utils
+
+# isort: split
+
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import configs
+import evaluation
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+configs.register_evaluate()
+
+
+def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig) -> Iterator[dict]:
+    """Each episode's result row, as it finishes: in this process or on Ray actors."""
+    worker_args = {"planner": cfg.planner_settings, "compile": cfg.planner.compile,
+                   "matmul_dtype": cfg.planner.matmul_dtype, "device": cfg.device,
+                   "threads": cfg.worker_threads}
+    workers = min(cfg.workers, len(episodes))
+    if workers <= 1 and cfg.ray.address is None:
+        worker = evaluation.EpisodeWorker(**worker_args)
+        try:
+            for episode in episodes:
+                yield worker.play(episode)
+        finally:
+            worker.close()
+        return
+    utils.require_ray("evaluate.py with workers > 1")
+    import ray
+    from ray.util import ActorPool
+
+    ray.init(**utils.ray_init_config(cfg.ray, workers * cfg.worker_threads, cfg.worker_threads))
+    try:
+        actor = ray.remote(num_cpus=cfg.worker_threads)(evaluation.EpisodeWorker)
+        pool = ActorPool([actor.remote(**worker_args) for _ in range(max(workers, 1))])
+        # Episodes come checkpoint by checkpoint: each actor reads a checkpoint once.
+        yield from pool.map_unordered(lambda a, e: a.play.remote(e), episodes)
+    finally:
+        ray.shutdown()
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="evaluate")
+def main(raw: DictConfig) -> None:
+    cfg: configs.EvaluateConfig = configs.load(raw)  # exits naming the key of a bad value
+    out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
+    torch.set_num_threads(cfg.worker_threads)
+
+    # What to play: runs -> checkpoints x tasks x episodes, all checked before any plays.
+    try:
+        runs = [evaluation.describe_run(r) for r in cfg.runs]
+        envs = sorted({str(r["env"]) for r in runs})
+        if len(envs) != 1:
+            raise ValueError(f"runs: all runs must be of one env, got {envs}")
+        specs = [evaluation.parse_task(envs[0], t, cfg.forms) for t in cfg.tasks]
+        for spec in specs:
+            evaluation.task_planner(spec, cfg.planner_settings)
+        episodes = evaluation.episodes_for(runs, specs, iterations=cfg.iterations,
+                                           episodes=cfg.episodes, seed=cfg.seed,
+                                           episode_length=cfg.episode_length)
+    except ValueError as err:
+        raise utils.ConfigError(f"config error: {err}") from None
+    if not episodes:
+        raise utils.ConfigError("config error: tasks: no run can play these object counts "
+                                "(the MLP baseline plays only its free-play count)")
+
+    # Resume: the episodes already in episodes.jsonl, if played with these settings.
+    settings = {"forms": cfg.forms, "planner": cfg.planner_settings, "seed": cfg.seed,
+                "episode_length": cfg.episode_length, "matmul_dtype": cfg.planner.matmul_dtype}
+    fingerprint = evaluation.settings_fingerprint(settings)
+    results_file = out_dir / "episodes.jsonl"
+    done = evaluation.read_results(results_file)
+    if any(r.get("settings") != fingerprint for r in done):
+        raise utils.ConfigError(
+            f"config error: {results_file} holds episodes played with other settings "
+            "(forms, planner, seed, episode_length or matmul_dtype); choose another output_dir")
+    OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
+    finished = {r["key"] for r in done}
+    todo = [e for e in episodes if e.key not in finished]
+    print(f"evaluate: {len(episodes)} episodes ({len(episodes) - len(todo)} already played) "
+          f"of {len(runs)} run(s) x {len(specs)} task(s) -> {out_dir}")
+
+    progress = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
+                    desc="zero-shot episodes", unit="ep")
+    try:
+        for row in play(todo, cfg):
+            evaluation.append_result(results_file, {**row, "settings": fingerprint})
+            progress.update(1)
+    except KeyboardInterrupt:
+        progress.close()
+        raise utils.ConfigError(f"stopped: the finished episodes are in {results_file}; "
+                                "the same command resumes") from None
+    progress.close()
+
+    # The tables and curves of the episodes asked for.
+    wanted = {e.key for e in episodes}
+    rows = [r for r in evaluation.read_results(results_file) if r["key"] in wanted]
+    summary = evaluation.summarise(rows)
+    interaction = evaluation.interaction_summary(runs)
+    (out_dir / "results.json").write_text(json.dumps(
+        {"settings": settings, "runs": runs, "tasks": [vars(s) for s in specs], **summary,
+         "interaction": interaction}, indent=2))
+    table = evaluation.markdown_table(summary)
+    evaluation.plot_curves(summary, out_dir / "success_curves.png")
+    if interaction:  # the runs' own free-play interaction metrics, beside their success
+        table += "\n" + evaluation.interaction_table(interaction)
+        evaluation.plot_interaction(interaction, out_dir / "interaction_metrics.png")
+    (out_dir / "results.md").write_text(table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,486 @@
+"""Zero-shot evaluation shared by ``zero_shot.py`` and ``evaluate.py``.
+
+One *episode* of a zero-shot evaluation is fixed by the checkpoint, the task,
+the object count and the episode's seed: episode ``e`` of an evaluation with
+seed ``s`` seeds the env and the planner with ``s + e``, so the same episodes
+(start states and goals) are played by every checkpoint and every method, and
+an episode gives the same score wherever it runs (in the recipe's process or
+on any Ray worker). :class:`EpisodeWorker` plays episodes and keeps what it
+built: each checkpoint is read once and each task's env and planner are built
+once per worker. :func:`summarise` turns the per-episode scores into the
+tables and curves of the paper's Tables S5/S6 and Fig. S10.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import configs
+import torch
+
+from ceeus_torchrl.metrics import episode_score
+from ceeus_torchrl.planners import ICEMConfig
+from ceeus_torchrl.tasks import get_task
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What to evaluate: a task of an env, its object count, reward and success forms."""
+
+    env: str
+    task: str
+    num_objects: int
+    reward_form: str
+    success_form: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.task} ({self.num_objects} objects)"
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env constructor's object, reward and success arguments."""
+        return configs.task_env_kwargs(self.env, self.task, self.num_objects,
+                                       self.reward_form, self.success_form)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One zero-shot episode: a checkpoint's model on a task, with the episode's seed."""
+
+    checkpoint: str  # the checkpoint file
+    method: str  # the free-play method that trained it (CEE-US, MLP + iCEM, ...)
+    run: str  # the free-play run (a directory, or the file)
+    run_seed: int | None  # the free-play run's seed (None: unknown)
+    iteration: int | None  # the free-play iteration of the checkpoint
+    spec: TaskSpec
+    episode: int
+    seed: int  # env and planner seed of this episode
+    steps: int  # episode length
+
+    @property
+    def key(self) -> str:
+        """Identifies the episode among the results of one evaluation."""
+        s = self.spec
+        return f"{self.checkpoint}|{s.task}|{s.num_objects}|{self.episode}"
+
+
+def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
+    """The mean and its standard error (sample std / sqrt(n); 0 for one value).
+
+    Examples:
+        >>> mean_stderr([0.0, 1.0])
+        (0.5, 0.5)
+    """
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, 0.0
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1) / n)
+
+
+def settings_fingerprint(settings: Mapping[str, Any]) -> str:
+    """A short hash of the settings that change an episode's score (resume checks it)."""
+    return hashlib.blake2b(json.dumps(settings, sort_keys=True).encode(), digest_size=6).hexdigest()
+
+
+# ------------------------------------------------------------------ playing
+class EpisodeWorker:
+    """Plays zero-shot episodes; keeps loaded checkpoints and built planners.
+
+    A planner (and its env) is built once per model architecture and task spec
+    and compiled once; a new checkpoint's weights are copied into its model.
+    Run it in the recipe's process or as a Ray actor (``ray.remote(EpisodeWorker)``).
+
+    Args:
+        planner: per-task planner settings: ``{"profile": ..., field: value}``
+            (any :class:`ICEMConfig` field; the task's values otherwise).
+        compile: ``torch.compile`` the planner's imagined step.
+        matmul_dtype: the planner's GEMM dtype.
+        device: ``cpu``, ``cuda``, ...
+        threads: torch threads of this worker (``None``: leave as is).
+    """
+
+    def __init__(self, planner: Mapping[str, Any], *, compile: bool, matmul_dtype: str,
+                 device: str = "cpu", threads: int | None = 1) -> None:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.planner = dict(planner)
+        self.compile, self.matmul_dtype = compile, matmul_dtype
+        self.device = torch.device(device)
+        self._models: dict[str, torch.nn.Module] = {}
+        self._players: dict[tuple, tuple] = {}
+
+    def model(self, checkpoint: str, spec: TaskSpec) -> torch.nn.Module:
+        """The checkpoint's world model, read once."""
+        from ceeus_torchrl.models import load_world_model
+
+        if checkpoint not in self._models:
+            self._models[checkpoint] = load_world_model(
+                checkpoint, map_location=self.device, env=spec.env, num_objects=spec.num_objects)
+        return self._models[checkpoint]
+
+    def _player(self, model: torch.nn.Module, spec: TaskSpec, steps: int):
+        from ceeus_torchrl.models import build_world_model
+        from ceeus_torchrl.rewards import TaskReward
+
+        import utils
+
+        key = (json.dumps(model.config, sort_keys=True), spec, steps)
+        if key not in self._players:
+            net = build_world_model(model.config).to(self.device).eval()
+            env = utils.make_env(spec.env, spec.task, device=self.device, seed=0,
+                                 max_episode_steps=steps, **spec.env_kwargs())
+            # Per-member rewards: the planner reduces each member's trajectory over time
+            # before averaging over members (docs/method.md).
+            reward = TaskReward.from_env(env, member_mean=False).to(self.device)
+            planner = utils.make_planner(task_planner(spec, self.planner), env, net, reward,
+                                         seed=0, compile=self.compile,
+                                         matmul_dtype=self.matmul_dtype)
+            self._players[key] = (net, env, planner, None)
+        return key
+
+    def play(self, episode: Episode, callback=None) -> dict[str, Any]:
+        """Play one episode; its result row (``score`` and the episode's identity)."""
+        model = self.model(episode.checkpoint, episode.spec)
+        key = self._player(model, episode.spec, episode.steps)
+        net, env, planner, loaded = self._players[key]
+        if loaded != episode.checkpoint:  # this planner's model gets the checkpoint's weights
+            net.load_state_dict(model.state_dict())
+            self._players[key] = (net, env, planner, episode.checkpoint)
+        env.set_seed(episode.seed)
+        planner.set_seed(episode.seed)
+        planner.reset()
+        with torch.no_grad():
+            rollout = env.rollout(episode.steps, planner, break_when_any_done=False,
+                                  callback=callback)
+        scoring = get_task(episode.spec.env, episode.spec.task).scoring
+        score = episode_score(rollout["next", "success"].cpu(), scoring).item()
+        return {**result_identity(episode), "score": score}
+
+    def play_many(self, episodes: Sequence[Episode]) -> list[dict[str, Any]]:
+        """Play several episodes in order (one Ray task for a chunk of them)."""
+        return [self.play(e) for e in episodes]
+
+    def close(self) -> None:
+        for _, env, _, _ in self._players.values():
+            if not env.is_closed:
+                env.close()
+        self._players.clear()
+
+
+def task_planner(spec: TaskSpec, settings: Mapping[str, Any]) -> ICEMConfig:
+    """The task's planner (Table S4 / the original configs) with ``settings`` applied.
+
+    ``settings["profile"]`` picks the task's values (``original`` by default);
+    the other entries override single fields. Raises ``ValueError`` naming a
+    bad field.
+    """
+    settings = dict(settings)
+    profile = settings.pop("profile", None) or ICEMConfig.profile
+    return get_task(spec.env, spec.task).planner_config(profile, **settings)
+
+
+def result_identity(episode: Episode) -> dict[str, Any]:
+    """The fields of an episode's result row other than its score."""
+    return {
+        "key": episode.key, "checkpoint": episode.checkpoint, "method": episode.method,
+        "run": episode.run, "run_seed": episode.run_seed, "iteration": episode.iteration,
+        **asdict(episode.spec), "episode": episode.episode, "seed": episode.seed,
+        "steps": episode.steps,
+    }
+
+
+# ------------------------------------------------------------------ what to play
+def describe_run(spec: str) -> dict[str, Any]:
+    """A free-play run's method, seed and checkpoints, read from its directory.
+
+    ``spec`` may also be a checkpoint file or ``pretrained:NAME``: one
+    checkpoint, the method named after it. ``fixed_objects`` is the one
+    object count a model handles (the MLP baseline's), else ``None``.
+    """
+    from ceeus_torchrl.models import checkpoint_path
+
+    path = Path(spec)
+    if path.is_dir() and (path / "config.yaml").is_file():
+        from omegaconf import OmegaConf
+
+        saved = OmegaConf.load(path / "config.yaml")
+        files = sorted((path / "checkpoints").glob("model_iter_*.pt"))
+        if not files:
+            raise ValueError(f"{path}: the run has no checkpoint yet (checkpoints/model_iter_*.pt)")
+        run = {"run": str(path.resolve()), "seed": int(saved.seed),
+               "method": method_name(saved.policy, saved.model.name),
+               "checkpoints": {int(f.stem.rsplit("_", 1)[1]): str(f.resolve()) for f in files}}
+    else:
+        file = checkpoint_path(spec)  # ValueError naming a missing file or pretrained name
+        run = {"run": str(spec), "seed": None, "method": str(spec), "checkpoints": None,
+               "file": str(file.resolve())}
+    first = run.get("file") or next(iter(run["checkpoints"].values()))
+    try:
+        payload = torch.load(first, map_location="cpu", weights_only=True)
+        extra, config = payload.get("extra", {}), payload["config"]
+    except Exception as err:  # noqa: BLE001 - any failure means an unreadable checkpoint
+        raise ValueError(f"{first}: cannot be read as a world-model checkpoint "
+                         f"({type(err).__name__})") from None
+    if run["checkpoints"] is None:
+        run["checkpoints"] = {extra.get("iteration"): run.pop("file")}
+    return {**run, "env": extra.get("env"), "fixed_objects": config.get("num_objects")}
+
+
+def method_name(policy: str, model: str) -> str:
+    """The paper's name of a free-play method.
+
+    Examples:
+        >>> method_name("icem", "gnn"), method_name("icem", "mlp"), method_name("random", "gnn")
+        ('CEE-US', 'MLP + iCEM', 'random exploration (GNN)')
+    """
+    if policy == "random":
+        return f"random exploration ({model.upper()})"
+    return "CEE-US" if model == "gnn" else f"{model.upper()} + iCEM"
+
+
+def parse_task(env: str, text: str, forms: str) -> TaskSpec:
+    """``push`` or ``push:6`` as a :class:`TaskSpec` (``forms``: ``published`` or ``paper``)."""
+    name, _, count = text.partition(":")
+    task = get_task(env, name)  # ValueError naming the task and the valid ones
+    if count and not count.isdigit():
+        raise ValueError(f"tasks entry {text!r}: the object count after ':' must be a number")
+    n = int(count) if count else task.num_objects
+    if not 1 <= n <= configs.object_limit(env):
+        raise ValueError(f"tasks entry {text!r}: the object count must be in "
+                         f"1..{configs.object_limit(env)}")
+    published = forms == "published"
+    return TaskSpec(env, name, n,
+                    task.published_reward_form if published else "paper",
+                    task.published_success_form if published else "paper")
+
+
+def episodes_for(runs: Iterable[Mapping[str, Any]], specs: Sequence[TaskSpec], *,
+                 iterations: Sequence[int] | None, episodes: int, seed: int | None,
+                 episode_length: int | None = None) -> list[Episode]:
+    """Every episode of the evaluation, checkpoint by checkpoint (workers load each once)."""
+    out = []
+    for run in runs:
+        if run["fixed_objects"] is not None:  # the MLP baseline: its free-play count only
+            specs_run = [s for s in specs if s.num_objects == run["fixed_objects"]]
+        else:
+            specs_run = list(specs)
+        chosen = run["checkpoints"]
+        if iterations is not None:
+            missing = sorted(set(iterations) - set(chosen))
+            if missing:
+                raise ValueError(f"{run['run']}: no checkpoint of iteration(s) {missing} "
+                                 f"(it has {sorted(k for k in chosen if k is not None)})")
+            chosen = {i: chosen[i] for i in iterations}
+        for iteration, file in sorted(chosen.items(), key=lambda kv: kv[0] or 0):
+            for spec in specs_run:
+                task = get_task(spec.env, spec.task)
+                base = task.eval_seed if seed is None else seed
+                steps = episode_length or task.episode_length(spec.num_objects)
+                out += [Episode(file, run["method"], run["run"], run["seed"], iteration, spec,
+                                e, base + e, steps) for e in range(episodes)]
+    return out
+
+
+# ------------------------------------------------------------------ results
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """The result rows saved so far (a torn last line, from a kill mid-write, is dropped)."""
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def append_result(path: Path, row: Mapping[str, Any]) -> None:
+    """Append one result row and flush it to disk (nothing finished is lost on a kill)."""
+    torn = False
+    if path.is_file() and path.stat().st_size > 0:
+        with path.open("rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+    with path.open("a") as f:
+        # A kill mid-write left a partial last row: the new row starts on a line of its own.
+        f.write(("\n" if torn else "") + json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Success per method, free-play iteration and task: mean ± s.e. across seeds.
+
+    Episodes are pooled within a run (seed); the standard error is over the
+    runs' means when a method has two runs or more, else over the single
+    run's episodes (``stderr_over`` says which).
+    """
+    per_run: dict[tuple, list[float]] = defaultdict(list)
+    for r in rows:
+        per_run[(r["method"], r["iteration"], r["task"], r["num_objects"], r["run"])].append(r["score"])
+    grouped: dict[tuple, dict[str, list[float]]] = defaultdict(dict)
+    for (method, iteration, task, n, run), scores in per_run.items():
+        grouped[(method, iteration, task, n)][run] = scores
+    entries = []
+    for (method, iteration, task, n), runs in sorted(grouped.items(), key=lambda kv: str(kv[0])):
+        means = [sum(s) / len(s) for s in runs.values()]
+        if len(runs) > 1:
+            mean, err = mean_stderr(means)
+            over = "seeds"
+        else:
+            mean, err = mean_stderr(next(iter(runs.values())))
+            over = "episodes"
+        entries.append({
+            "method": method, "iteration": iteration, "task": task, "num_objects": n,
+            "success_mean": mean, "success_stderr": err, "stderr_over": over,
+            "seeds": len(runs), "episodes": sum(len(s) for s in runs.values()),
+            "per_seed": {run: sum(s) / len(s) for run, s in runs.items()},
+        })
+    return {"entries": entries}
+
+
+def final_entries(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Each method's entry at its last evaluated free-play iteration, per task."""
+    last: dict[tuple, dict[str, Any]] = {}
+    for e in summary["entries"]:
+        k = (e["method"], e["task"], e["num_objects"])
+        if k not in last or (e["iteration"] or 0) > (last[k]["iteration"] or 0):
+            last[k] = e
+    return list(last.values())
+
+
+def markdown_table(summary: Mapping[str, Any]) -> str:
+    """A Table S5/S6 layout: a row per task and object count, a column per method."""
+    final = final_entries(summary)
+    methods = sorted({e["method"] for e in final})
+    rows = sorted({(e["task"], e["num_objects"]) for e in final})
+    cell = {(e["method"], e["task"], e["num_objects"]): e for e in final}
+    lines = ["| task | objects | " + " | ".join(methods) + " |",
+             "|---|---|" + "---|" * len(methods)]
+    for task, n in rows:
+        cells = []
+        for m in methods:
+            e = cell.get((m, task, n))
+            if e is None:
+                cells.append("–")
+                continue
+            mark = "" if e["stderr_over"] == "seeds" else "†"
+            cells.append(f"{e['success_mean']:.3f} ± {e['success_stderr']:.3f}{mark} "
+                         f"({e['seeds']} × {e['episodes'] // e['seeds']} ep., it. {e['iteration']})")
+        lines.append(f"| {task} | {n} | " + " | ".join(cells) + " |")
+    lines += ["", "Success rate, mean ± standard error across seeds (free-play runs), episodes "
+              "pooled within a seed; (seeds × episodes per seed, free-play iteration of the "
+              "checkpoint). † one seed: the standard error is over its episodes."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
+    """Success against free-play iteration, a panel per task, a line per method (Fig. S10)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = [e for e in summary["entries"] if e["iteration"] is not None]
+    panels = sorted({(e["task"], e["num_objects"]) for e in entries})
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.6), squeeze=False)
+    for ax, (task, n) in zip(axes[0], panels, strict=True):
+        for method in sorted({e["method"] for e in entries}):
+            pts = sorted((e["iteration"], e["success_mean"], e["success_stderr"]) for e in entries
+                         if e["method"] == method and e["task"] == task and e["num_objects"] == n)
+            if not pts:
+                continue
+            x, y, err = zip(*pts, strict=True)
+            ax.plot(x, y, marker="o", label=method)
+            ax.fill_between(x, [a - b for a, b in zip(y, err, strict=True)],
+                            [a + b for a, b in zip(y, err, strict=True)], alpha=0.2)
+        ax.set(title=f"{task}, {n} objects", xlabel="free-play iteration",
+               ylabel="success rate", ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ free-play metrics
+def interaction_history(run_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """A free-play run's interaction metrics per iteration, from its CSV logs."""
+    folder = Path(run_dir) / "logs" / "scalars" / "interaction"
+    history = {}
+    for csv in sorted(folder.glob("*.csv")):
+        rows = [line.split(",") for line in csv.read_text().splitlines() if line.strip()]
+        history[csv.stem] = [(int(i), float(v)) for i, v, *_ in rows]
+    return history
+
+
+def interaction_summary(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per method and metric: the seeds' mean per iteration and the mean over all iterations."""
+    by_method: dict[str, list[dict[str, list[tuple[int, float]]]]] = defaultdict(list)
+    for run in runs:
+        history = interaction_history(run["run"]) if Path(run["run"]).is_dir() else {}
+        if history:
+            by_method[run["method"]].append(history)
+    out: dict[str, dict[str, Any]] = {}
+    for method, histories in by_method.items():
+        out[method] = {}
+        for metric in sorted(set().union(*histories)):
+            per_iteration: dict[int, list[float]] = defaultdict(list)
+            for h in histories:
+                for i, v in h.get(metric, []):
+                    per_iteration[i].append(v)
+            curve = [(i, sum(v) / len(v)) for i, v in sorted(per_iteration.items())]
+            out[method][metric] = {"curve": curve, "seeds": len(histories),
+                                   "mean": sum(v for _, v in curve) / len(curve)}
+    return out
+
+
+def interaction_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """A row per method: each interaction metric's mean over the free-play iterations."""
+    metrics = sorted({m for per in summary.values() for m in per})
+    lines = ["| method | seeds | iterations | " + " | ".join(metrics) + " |",
+             "|---|---|---|" + "---|" * len(metrics)]
+    for method, per in sorted(summary.items()):
+        any_metric = next(iter(per.values()))
+        lines.append(f"| {method} | {any_metric['seeds']} | {len(any_metric['curve'])} | "
+                     + " | ".join(f"{per[m]['mean']:.3f}" if m in per else "–" for m in metrics)
+                     + " |")
+    lines += ["", "Fraction of free-play steps, mean over iterations and seeds."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_interaction(summary: Mapping[str, Mapping[str, Any]], path: Path) -> None:
+    """Interaction metrics against free-play iteration, a panel per metric, a line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = sorted({m for per in summary.values() for m in per})
+    if not metrics:
+        return
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        for method, per in sorted(summary.items()):
+            if metric in per:
+                x, y = zip(*per[metric]["curve"], strict=True)
+                ax.plot(x, y, marker=".", label=method)
+        ax.set(title=metric.removeprefix("rel_").replace("_", " "), xlabel="free-play iteration",
+               ylabel="fraction of steps")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

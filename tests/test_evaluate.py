@@ -1,0 +1,191 @@
+"""``recipes/evaluate.py``: runs x checkpoints x tasks to tables, JSON and curves; resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ceeus_torchrl.tasks import get_task
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import evaluation  # noqa: E402
+
+ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+# A tiny planner and short episodes: the mechanics, not the success rates.
+TINY = ["planner.compile=false", "planner.planning_horizon=4", "planner.num_samples=8",
+        "planner.num_elites=2", "planner.iterations=1", "episode_length=6", "workers=1"]
+
+
+def recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """Two seeds of a smoke CEE-US run and one of the MLP baseline (checkpoints 1 and 2)."""
+    base = tmp_path_factory.mktemp("free_play")
+    out = {}
+    for name, extra in (("gnn0", ["seed=0"]), ("gnn1", ["seed=1"]), ("mlp0", ["model=mlp"])):
+        out[name] = base / name
+        recipe("cee_us.py", "env=playground", "budget=smoke", "heldout_episodes=0",
+               "num_threads=1", f"output_dir={out[name]}", *extra)
+    return out
+
+
+def read_rows(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_evaluate_writes_table_json_and_curves(runs: dict[str, Path], tmp_path: Path):
+    out = tmp_path / "ev"
+    proc = recipe("evaluate.py", f"runs=[{runs['gnn0']},{runs['gnn1']},{runs['mlp0']}]",
+                  "tasks=[push:4,push:2]", "episodes=2", f"output_dir={out}", *TINY)
+    rows = read_rows(out)
+    # 2 GNN runs x 2 checkpoints x 2 tasks x 2 episodes, and the MLP's 4-object task only.
+    assert len(rows) == 2 * 2 * 2 * 2 + 2 * 1 * 2
+    assert {(r["method"], r["num_objects"]) for r in rows} == {
+        ("CEE-US", 4), ("CEE-US", 2), ("MLP + iCEM", 4)}
+    # The same episodes (seeds) for every checkpoint and method: the task's seed + e.
+    base = get_task("playground", "push").eval_seed
+    assert {r["seed"] for r in rows} == {base, base + 1}
+    assert {r["iteration"] for r in rows} == {1, 2}
+    # Push defaults to the published reward and success forms.
+    assert {(r["reward_form"], r["success_form"]) for r in rows} == {("original", "original")}
+    result = json.loads((out / "results.json").read_text())
+    entry = next(e for e in result["entries"] if e["method"] == "CEE-US" and e["iteration"] == 2
+                 and e["num_objects"] == 4)
+    assert entry["seeds"] == 2 and entry["episodes"] == 4 and entry["stderr_over"] == "seeds"
+    per_seed = [sum(r["score"] for r in rows if r["run"] == str(runs[k].resolve())
+                    and r["iteration"] == 2 and r["num_objects"] == 4) / 2 for k in ("gnn0", "gnn1")]
+    assert entry["success_mean"] == pytest.approx(sum(per_seed) / 2)
+    table = (out / "results.md").read_text()
+    assert "| task | objects | CEE-US | MLP + iCEM |" in table
+    assert "| push | 2 |" in table and "| push | 4 |" in table and table in proc.stdout
+    assert (out / "success_curves.png").stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_evaluate_scores_match_zero_shot_and_resume_skips_played(runs: dict[str, Path],
+                                                                 tmp_path: Path):
+    out = tmp_path / "ev"
+    args = [f"runs=[{runs['gnn0']}]", "tasks=[push:2]", "iterations=[2]", f"output_dir={out}", *TINY]
+    recipe("evaluate.py", "episodes=2", *args)
+    first = read_rows(out)
+    # zero_shot.py plays the same episodes (seed + e) to the same scores.
+    zs = tmp_path / "zs"
+    recipe("zero_shot.py", "env=playground", "task=push", "num_objects=2", "episodes=2",
+           f"checkpoint={runs['gnn0']}", "task.episode_length=6", f"output_dir={zs}",
+           *[o for o in TINY if o.startswith("planner.")])
+    assert json.loads((zs / "results.json").read_text())["scores"] == [r["score"] for r in first]
+    # More episodes later: only the new ones are played, the old rows are kept as they were.
+    proc = recipe("evaluate.py", "episodes=3", *args)
+    assert "3 episodes (2 already played)" in proc.stdout
+    rows = read_rows(out)
+    assert rows[:2] == first and [r["episode"] for r in rows] == [0, 1, 2]
+    # Other settings into the same output_dir are refused, in one line.
+    proc = recipe("evaluate.py", "episodes=3", *args, "planner.num_samples=9", check=False)
+    assert proc.returncode != 0
+    assert "holds episodes played with other settings" in proc.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_killed_evaluation_resumes_without_replaying(runs: dict[str, Path], tmp_path: Path):
+    out = tmp_path / "ev"
+    args = [f"runs=[{runs['gnn0']}]", "tasks=[push:3]", "episodes=6", f"output_dir={out}",
+            *TINY[:-2], "episode_length=40", "workers=1"]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "evaluate.py"), *args],
+                            cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    results = out / "episodes.jsonl"
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if results.is_file() and len(results.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the evaluation ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    played = read_rows(out)
+    assert 2 <= len(played) < 12
+    with results.open("a") as f:  # a row torn by the kill
+        f.write('{"key": "torn')
+    recipe("evaluate.py", *args)
+    rows = evaluation.read_results(results)
+    keys = [r["key"] for r in rows]
+    assert len(keys) == len(set(keys)) == 12 and rows[:len(played)] == played
+
+
+def test_summary_is_mean_and_stderr_across_seeds():
+    def row(run, score, iteration=5, method="CEE-US"):
+        return {"method": method, "iteration": iteration, "task": "push", "num_objects": 4,
+                "run": run, "score": score}
+    rows = [row("a", 1.0), row("a", 0.0), row("b", 1.0), row("b", 1.0), row("c", 0.5, method="M")]
+    entries = {e["method"]: e for e in evaluation.summarise(rows)["entries"]}
+    # Seeds: means 0.5 and 1.0 -> 0.75 ± 0.25 over the two seeds, not over the 4 episodes.
+    assert entries["CEE-US"]["success_mean"] == pytest.approx(0.75)
+    assert entries["CEE-US"]["success_stderr"] == pytest.approx(0.25)
+    assert (entries["CEE-US"]["seeds"], entries["CEE-US"]["episodes"]) == (2, 4)
+    assert entries["M"]["stderr_over"] == "episodes"
+    table = evaluation.markdown_table(evaluation.summarise(rows))
+    assert "0.750 ± 0.250 (2 × 2 ep., it. 5)" in table and "0.500 ± 0.000†" in table
+    # The table takes each method's last evaluated iteration.
+    later = evaluation.summarise([*rows, row("a", 0.0, iteration=9), row("b", 0.0, iteration=9)])
+    assert "0.000 ± 0.000 (2 × 1 ep., it. 9)" in evaluation.markdown_table(later)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["tasks=[stack]"], "unknown task"),
+    (["tasks=[push:x]"], "the object count after ':' must be a number"),
+    (["tasks=[push:99]"], "the object count must be in 1..10"),
+    (["tasks=[push]", "iterations=[7]"], "no checkpoint of iteration(s) [7]"),
+    (["tasks=[push]", "forms=mine"], "forms"),
+    (["tasks=[push]", "planner.init_std=0"], "init_std must be > 0"),
+])
+def test_bad_evaluation_settings_fail_in_one_line(runs: dict[str, Path], tmp_path: Path,
+                                                  overrides: list[str], message: str):
+    proc = recipe("evaluate.py", f"runs=[{runs['gnn0']}]", f"output_dir={tmp_path / 'ev'}",
+                  *overrides, check=False)
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert message in last, proc.stderr
+    assert not (tmp_path / "ev" / "episodes.jsonl").exists()
+
+
+def test_missing_run_is_named(tmp_path: Path):
+    proc = recipe("evaluate.py", f"runs=[{tmp_path / 'nope'}]", "tasks=[push]",
+                  f"output_dir={tmp_path / 'ev'}", check=False)
+    assert proc.returncode != 0 and "nope" in proc.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_ray_workers_play_the_same_episodes(runs: dict[str, Path], tmp_path: Path):
+    """Two Ray actors give the scores of one in-process worker (run without a network)."""
+    pytest.importorskip("ray")
+    from test_collection import _loopback_only
+
+    command = _loopback_only([sys.executable, str(ROOT / "recipes" / "evaluate.py")])
+    if command is None:
+        pytest.skip("needs a loopback-only network namespace (unshare -n) for Ray's servers")
+    common = [f"runs=[{runs['gnn0']}]", "tasks=[push:2]", "episodes=3", *TINY[:-1]]
+    recipe("evaluate.py", f"output_dir={tmp_path / 'one'}", *common, "workers=1")
+    proc = subprocess.run([*command, f"output_dir={tmp_path / 'ray'}", *common, "workers=2"],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    key = lambda r: r["key"]  # noqa: E731
+    one = sorted(read_rows(tmp_path / "one"), key=key)
+    ray = sorted(read_rows(tmp_path / "ray"), key=key)
+    assert [r["score"] for r in one] == [r["score"] for r in ray] and len(one) == 6
+    shutil.rmtree(tmp_path / "ray", ignore_errors=True)
