@@ -147,9 +147,9 @@ def test_summary_is_mean_and_stderr_across_seeds():
 
 
 @pytest.mark.parametrize("overrides, message", [
-    (["tasks=[stack]"], "unknown task"),
+    (["tasks=[stack]"], "unknown playground task 'stack'; known: free_play, push"),
     (["tasks=[push:x]"], "the object count after ':' must be a number"),
-    (["tasks=[push:99]"], "the object count must be in 1..10"),
+    (["tasks=[push:99]"], "the object count must be in 1..8"),
     (["tasks=[push]", "iterations=[7]"], "no checkpoint of iteration(s) [7]"),
     (["tasks=[push]", "forms=mine"], "forms"),
     (["tasks=[push]", "planner.init_std=0"], "init_std must be > 0"),
@@ -189,3 +189,21 @@ def test_ray_workers_play_the_same_episodes(runs: dict[str, Path], tmp_path: Pat
     ray = sorted(read_rows(tmp_path / "ray"), key=key)
     assert [r["score"] for r in one] == [r["score"] for r in ray] and len(one) == 6
     shutil.rmtree(tmp_path / "ray", ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_evaluate_construction_two_tasks(tmp_path: Path):
+    """CONSTRUCTION: two checkpoints x two tasks with their own object counts."""
+    run = tmp_path / "c"
+    recipe("cee_us.py", "env=construction", "budget=smoke", "heldout_episodes=0",
+           "num_threads=1", f"output_dir={run}")
+    out = tmp_path / "ev"
+    recipe("evaluate.py", f"runs=[{run}]", "tasks=[stack:2,flip:3]", "episodes=1",
+           f"output_dir={out}", *TINY)
+    rows = read_rows(out)
+    assert sorted((r["iteration"], r["task"], r["num_objects"]) for r in rows) == [
+        (1, "flip", 3), (1, "stack", 2), (2, "flip", 3), (2, "stack", 2)]
+    # stack's published reward form is the original code's; flip's too.
+    assert {r["reward_form"] for r in rows} == {"original"}
+    table = (out / "results.md").read_text()
+    assert "| flip | 3 |" in table and "| stack | 2 |" in table

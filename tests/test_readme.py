@@ -12,7 +12,8 @@ from test_recipe_config import _load
 README = Path(__file__).resolve().parents[1] / "README.md"
 COMMANDS = [
     (match[1], " ".join(match[2].split()))
-    for match in re.finditer(r"python recipes/(cee_us|zero_shot)\.py([^`#\n]*)", README.read_text())
+    for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate)\.py([^`#\n]*)",
+                             README.read_text().replace("\\\n", " "))  # joins continued lines
 ]
 
 
@@ -43,14 +44,16 @@ def test_readme_add_your_own_task_example_runs(capsys):
 
 @pytest.mark.parametrize("recipe,args", COMMANDS, ids=[f"{r} {a}".strip() for r, a in COMMANDS])
 def test_readme_recipe_command_lines_are_valid(recipe, args):
-    # Hydra's flags aside; a --multirun sweep is checked at its first value.
-    overrides = [a.split(",")[0] for a in shlex.split(args) if not a.startswith("-") and a != "job"]
+    # Hydra's flags aside; a --multirun sweep is checked at its first value (a list is one value).
+    overrides = [a if "=[" in a else a.split(",")[0]
+                 for a in shlex.split(args) if not a.startswith("-") and a != "job"]
     _load(recipe, *overrides)
 
 
 def test_readme_lists_the_recipe_commands():
     assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
     assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
+    assert len([c for c in COMMANDS if c[0] == "evaluate"]) >= 6
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ import configs  # noqa: E402
 
 ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
-_REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot}
+_REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
+             "evaluate": configs.register_evaluate}
 
 
 def _compose(recipe: str, *overrides: str):
