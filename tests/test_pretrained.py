@@ -1,0 +1,54 @@
+"""The world models shipped in the package load by name and play zero-shot."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ceeus_torchrl.models import (
+    GNNEnsemble,
+    checkpoint_path,
+    load_world_model,
+    pretrained_names,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_pretrained_playground_loads_by_name():
+    assert "playground" in pretrained_names()
+    model = load_world_model("pretrained:playground", env="playground", num_objects=6)
+    assert isinstance(model, GNNEnsemble)
+    extra = model.checkpoint_extra
+    assert extra["env"] == "playground" and extra["iteration"] >= 1
+    # Small enough to ship: a few MB at most, no replay buffer.
+    assert checkpoint_path("pretrained:playground").stat().st_size < 5 * 2**20
+
+
+def test_unknown_pretrained_name_lists_the_shipped_ones():
+    with pytest.raises(ValueError, match="no pretrained model 'nope'; shipped: .*playground"):
+        checkpoint_path("pretrained:nope")
+    with pytest.raises(ValueError, match="playground.pt holds a model trained in 'playground'"):
+        load_world_model("pretrained:playground", env="construction")
+
+
+@pytest.mark.slow
+def test_zero_shot_runs_the_pretrained_model(tmp_path: Path):
+    # The README's command, shortened (a tiny planner, two short episodes).
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "zero_shot.py"), "env=playground", "task=push",
+         "checkpoint=pretrained:playground", "episodes=2", "task.episode_length=8",
+         "planner.compile=false", "planner.num_samples=8", "planner.num_elites=2",
+         "planner.iterations=1", f"output_dir={tmp_path}"],
+        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
+        timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((tmp_path / "results.json").read_text())
+    assert result["model"] == "GNNEnsemble" and result["episodes"] == 2
+    assert result["checkpoint"].endswith("pretrained/playground.pt")
+    assert (result["reward_form"], result["success_form"]) == ("original", "original")
