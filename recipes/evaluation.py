@@ -384,6 +384,13 @@ def markdown_table(summary: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _line_style(k: int) -> dict[str, Any]:
+    """The k-th method's line: its own dash and marker, so identical curves stay visible."""
+    dashes, markers = ("-", "--", ":", "-."), ("o", "s", "^", "D")
+    return {"linestyle": dashes[k % 4], "marker": markers[k % 4], "markersize": 8 - 1.5 * (k % 4),
+            "markerfacecolor": "none" if k % 2 else None}
+
+
 def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
     """Success against free-play iteration, a panel per task, a line per method (Fig. S10)."""
     import matplotlib
@@ -397,13 +404,13 @@ def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
         return
     fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.6), squeeze=False)
     for ax, (task, n) in zip(axes[0], panels, strict=True):
-        for method in sorted({e["method"] for e in entries}):
+        for k, method in enumerate(sorted({e["method"] for e in entries})):
             pts = sorted((e["iteration"], e["success_mean"], e["success_stderr"]) for e in entries
                          if e["method"] == method and e["task"] == task and e["num_objects"] == n)
             if not pts:
                 continue
             x, y, err = zip(*pts, strict=True)
-            ax.plot(x, y, marker="o", label=method)
+            ax.plot(x, y, label=method, **_line_style(k))
             ax.fill_between(x, [a - b for a, b in zip(y, err, strict=True)],
                             [a + b for a, b in zip(y, err, strict=True)], alpha=0.2)
         ax.set(title=f"{task}, {n} objects", xlabel="free-play iteration",
@@ -417,13 +424,27 @@ def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
 
 # ------------------------------------------------------------------ free-play metrics
 def interaction_history(run_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
-    """A free-play run's interaction metrics per iteration, from its CSV logs."""
+    """A free-play run's interaction metrics per iteration (1 = the first), from its CSV logs."""
     folder = Path(run_dir) / "logs" / "scalars" / "interaction"
     history = {}
     for csv in sorted(folder.glob("*.csv")):
         rows = [line.split(",") for line in csv.read_text().splitlines() if line.strip()]
-        history[csv.stem] = [(int(i), float(v)) for i, v, *_ in rows]
+        # The logs count iterations from 0; here 1 is the first, as the checkpoints count.
+        history[csv.stem] = [(int(i) + 1, float(v)) for i, v, *_ in rows]
     return history
+
+
+# Reading order of the interaction metrics, fewest objects first; the more specific
+# names are matched first ("more_than_two_objects" also contains "two_objects").
+_METRIC_RANKS = (("more_than_two", 2), ("two_or_more", 2), ("one_object", 0), ("two_objects", 1),
+                 ("air", 3), ("flip", 4), ("wall", 5))
+
+
+def _metric_order(metrics) -> list[str]:
+    """Known interaction metrics in reading order, others after them."""
+    rank = {m: next((r for key, r in _METRIC_RANKS if key in m), len(_METRIC_RANKS))
+            for m in metrics}
+    return sorted(metrics, key=lambda m: (rank[m], m))
 
 
 def interaction_summary(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -449,7 +470,7 @@ def interaction_summary(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str
 
 def interaction_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
     """A row per method: each interaction metric's mean over the free-play iterations."""
-    metrics = sorted({m for per in summary.values() for m in per})
+    metrics = _metric_order({m for per in summary.values() for m in per})
     lines = ["| method | seeds | iterations | " + " | ".join(metrics) + " |",
              "|---|---|---|" + "---|" * len(metrics)]
     for method, per in sorted(summary.items()):
@@ -468,15 +489,15 @@ def plot_interaction(summary: Mapping[str, Mapping[str, Any]], path: Path) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = sorted({m for per in summary.values() for m in per})
+    metrics = _metric_order({m for per in summary.values() for m in per})
     if not metrics:
         return
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
     for ax, metric in zip(axes[0], metrics, strict=True):
-        for method, per in sorted(summary.items()):
+        for k, (method, per) in enumerate(sorted(summary.items())):
             if metric in per:
                 x, y = zip(*per[metric]["curve"], strict=True)
-                ax.plot(x, y, marker=".", label=method)
+                ax.plot(x, y, label=method, **_line_style(k))
         ax.set(title=metric.removeprefix("rel_").replace("_", " "), xlabel="free-play iteration",
                ylabel="fraction of steps")
         ax.grid(alpha=0.3)

@@ -76,6 +76,13 @@ def test_evaluate_writes_table_json_and_curves(runs: dict[str, Path], tmp_path: 
     assert "| task | objects | CEE-US | MLP + iCEM |" in table
     assert "| push | 2 |" in table and "| push | 4 |" in table and table in proc.stdout
     assert (out / "success_curves.png").stat().st_size > 5000
+    # The runs' free-play interaction metrics (iterations counted from 1, as checkpoints).
+    assert ("| method | seeds | iterations | rel_one_object_time | rel_two_objects_time | "
+            "rel_more_than_two_objects_time | rel_wall_time |") in table
+    assert "| CEE-US | 2 | 2 |" in table and "| MLP + iCEM | 1 | 2 |" in table
+    curve = result["interaction"]["CEE-US"]["rel_wall_time"]["curve"]
+    assert [i for i, _ in curve] == [1, 2]
+    assert (out / "interaction_metrics.png").stat().st_size > 5000
 
 
 @pytest.mark.slow
