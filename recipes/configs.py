@@ -382,10 +382,10 @@ class ZeroShotConfig(RecipeConfig):
         _require(self, 1 <= self.num_objects <= limit, "num_objects", f"in 1..{limit}")
         _at_least(self, 1, "episodes")
 
-    def env_kwargs(self) -> dict[str, Any]:
-        """The env constructor's object, reward and success arguments for the task."""
-        return task_env_kwargs(self.env, self.task.name, self.num_objects,
-                               self.task.reward_form, self.task.success_form)
+    def task_spec(self) -> TaskSpec:
+        """The task, object count and forms to play."""
+        return TaskSpec(self.env, self.task.name, self.num_objects,
+                        self.task.reward_form, self.task.success_form)
 
 
 def object_limit(env: str) -> int:
@@ -393,12 +393,21 @@ def object_limit(env: str) -> int:
     return MAX_OBJECTS if env == "playground" else MAX_BLOCKS
 
 
-def task_env_kwargs(env: str, task: str, num_objects: int, reward_form: str,
-                    success_form: str) -> dict[str, Any]:
-    """A zero-shot task env's constructor arguments: its objects, reward and success forms."""
-    objects = ({"objects": get_task(env, task).object_types(num_objects)}
-               if env == "playground" else {"num_blocks": num_objects})
-    return {**objects, "reward_form": reward_form, "success_form": success_form}
+@dataclass(frozen=True)
+class TaskSpec:
+    """A zero-shot task to play: its env, name, object count, reward and success forms."""
+
+    env: str
+    task: str
+    num_objects: int
+    reward_form: str
+    success_form: str
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env constructor's object, reward and success arguments."""
+        objects = ({"objects": get_task(self.env, self.task).object_types(self.num_objects)}
+                   if self.env == "playground" else {"num_blocks": self.num_objects})
+        return {**objects, "reward_form": self.reward_form, "success_form": self.success_form}
 
 
 def _optional_fields(config: type) -> list[tuple[str, Any, Any]]:

@@ -25,30 +25,11 @@ from typing import Any
 
 import configs
 import torch
+from configs import TaskSpec
 
 from ceeus_torchrl.metrics import episode_score
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.tasks import get_task
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """What to evaluate: a task of an env, its object count, reward and success forms."""
-
-    env: str
-    task: str
-    num_objects: int
-    reward_form: str
-    success_form: str
-
-    @property
-    def label(self) -> str:
-        return f"{self.task} ({self.num_objects} objects)"
-
-    def env_kwargs(self) -> dict[str, Any]:
-        """The env constructor's object, reward and success arguments."""
-        return configs.task_env_kwargs(self.env, self.task, self.num_objects,
-                                       self.reward_form, self.success_form)
 
 
 @dataclass(frozen=True)
@@ -177,15 +158,13 @@ class EpisodeWorker:
 
 
 def task_planner(spec: TaskSpec, settings: Mapping[str, Any]) -> ICEMConfig:
-    """The task's planner (Table S4 / the original configs) with ``settings`` applied.
+    """The task's planner (the original configs / Table S4) with ``settings`` applied.
 
-    ``settings["profile"]`` picks the task's values (``original`` by default);
-    the other entries override single fields. Raises ``ValueError`` naming a
-    bad field.
+    ``settings["profile"]``, if given, picks the task's values (see
+    ``Task.planner_config``); the other entries override single fields.
+    Raises ``ValueError`` naming a bad field.
     """
-    settings = dict(settings)
-    profile = settings.pop("profile", None) or ICEMConfig.profile
-    return get_task(spec.env, spec.task).planner_config(profile, **settings)
+    return get_task(spec.env, spec.task).planner_config(**settings)
 
 
 def result_identity(episode: Episode) -> dict[str, Any]:

@@ -53,8 +53,7 @@ def main(raw: DictConfig) -> None:
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
 
     # The episodes: episode e has seed cfg.seed + e, as in evaluate.py.
-    spec = evaluation.TaskSpec(cfg.env, cfg.task.name, cfg.num_objects,
-                               cfg.task.reward_form, cfg.task.success_form)
+    spec = cfg.task_spec()
     steps = cfg.task.episode_length or task.episode_length(cfg.num_objects)
     try:  # a missing or corrupt file, a model of the other env, an MLP asked for a new count
         path = checkpoint_path(cfg.checkpoint)

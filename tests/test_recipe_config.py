@@ -171,17 +171,17 @@ def test_zero_shot_table_s4_values():
 def test_zero_shot_env_arguments_come_from_the_task():
     push = _load("zero_shot", "task=push", "checkpoint=x", "num_objects=6",
                  "task.reward_form=paper")
-    assert push.env_kwargs() == {
+    assert push.task_spec().env_kwargs() == {
         "objects": get_task("playground", "push").object_types(6),  # the push6 mix
         "reward_form": "paper", "success_form": "original",
     }
-    assert push.env_kwargs()["objects"].count("pyramid") == 2
+    assert push.task_spec().env_kwargs()["objects"].count("pyramid") == 2
     stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3")
-    assert stack.env_kwargs() == {"num_blocks": 3, "reward_form": "original",
+    assert stack.task_spec().env_kwargs() == {"num_blocks": 3, "reward_form": "original",
                                   "success_form": "paper"}
     stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3",
                   "task.reward_form=paper")
-    assert stack.env_kwargs() == {"num_blocks": 3, "reward_form": "paper", "success_form": "paper"}
+    assert stack.task_spec().env_kwargs() == {"num_blocks": 3, "reward_form": "paper", "success_form": "paper"}
 
 
 def test_zero_shot_forms_default_to_the_published_ones():
