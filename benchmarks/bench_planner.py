@@ -339,7 +339,7 @@ def _plan_agreement(
             ("bf16", bf16, i),
         ):
             planner.set_seed(seed)
-            planner.reset()
+            planner.reset_plan()
             action = planner(state.clone())["action"]
             plans[label] = (action, planner.last_plan["elite_mean"].clone())
             scores[label].append(_plan_score(env, state, plans[label][1]))

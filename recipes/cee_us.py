@@ -5,17 +5,22 @@ inside the GNN ensemble for the actions its members disagree about most, in
 the real MuJoCo env (``env.num_envs`` envs at once, one batched planning call
 per step; ``collector=multisync|ray`` spreads the episodes over worker
 processes or Ray actors, which receive the new weights after every training
-phase); the transitions go to a memory-mapped replay buffer in the
-run directory; the ensemble is retrained on all data; interaction metrics,
-losses and timings are logged. Checkpoints are atomic and a stopped run
-resumes where its last checkpoint left it. The config is
+phase), one round of episodes (an episode of every env) at a time; the
+transitions go to a memory-mapped replay buffer in the run directory; the
+ensemble is retrained on all data; interaction metrics, losses and timings
+are logged, one line per iteration, under a progress bar over env steps
+whose ETA counts the training time growing with the data. Checkpoints are
+atomic. The first Ctrl-C (or SIGTERM) stops after the current env step and
+saves everything but the unfinished episodes; a stopped run resumes exactly
+where it stopped, and a finished one can be extended. The config is
 ``configs.FreePlayConfig`` with the paper's values from the library
 (``--cfg job`` prints it as composed; ``config.yaml`` holds it as run, the
 planner after ``planner.profile``).
 
     python recipes/cee_us.py env=construction               # paper settings
-    python recipes/cee_us.py env=playground budget=smoke    # minutes on a CPU
-    python recipes/cee_us.py output_dir=runs/x resume=true  # continue a run
+    python recipes/cee_us.py env=playground budget=smoke    # seconds on a CPU
+    python recipes/cee_us.py output_dir=runs/x              # continue (or extend: env.iterations=N) a run
+    python recipes/cee_us.py env=playground resume=latest   # continue the newest PLAYGROUND GNN run
     python recipes/cee_us.py env.num_envs=5                 # 5 episodes per planning call
     python recipes/cee_us.py collector=multisync collector.workers=4   # 4 local workers
 """
@@ -28,31 +33,62 @@ import utils
 
 # isort: split
 
+import contextlib
+import copy
+import logging
+import shutil
+import sys
 import time
 from pathlib import Path
 
 import configs
 import hydra
+import progress
+import stopping
 import torch
+import video
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
-from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ceeus_torchrl.tasks import get_task
 from ceeus_torchrl.tasks.base import FreePlayTask
 
 # The schema and the env / model options, generated from the library's registries.
 configs.register_free_play()
+log = logging.getLogger("cee_us")
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="cee_us")
 def main(raw: DictConfig) -> None:
     # Hydra's job directory: output_dir, or output_dir/<job number> under --multirun.
+    # Hydra has created it; it is removed again if the run fails before writing to it.
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    overrides = HydraConfig.get().overrides.task  # this command line's key=value list
+    overrides = list(HydraConfig.get().overrides.task)  # this command line's key=value list
+    with utils.one_line_errors(run_dir), stopping.StopSignals() as stop:
+        free_play(raw, run_dir, overrides, stop)
+
+
+def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
+              stop: stopping.StopSignals) -> None:
+    # ---------------------------------------------------------------- which run
+    if raw.resume == "latest":  # the newest run of this env and model next to output_dir
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            raise utils.ConfigError("config value resume=latest is invalid with --multirun: "
+                                    "give each job's output_dir")
+        found = utils.latest_run(run_dir.parent, raw.env.name, raw.model.name)
+        if found is None:
+            raise utils.ConfigError(
+                f"resume=latest: {run_dir.parent} holds no {raw.env.name} {raw.model.name} "
+                "run with a checkpoint")
+        utils.remove_if_empty(run_dir)
+        run_dir = found
+        # env= and model= picked the run; its own settings are kept.
+        overrides = [o for o in overrides if not configs.named_keys([o]) & {"env", "model"}]
     resume = utils.find_resume_state(run_dir)
-    resume_state = None
+    resume_state, restarted = None, False
     if resume is not None:
         if raw.resume is False:
             raise utils.ConfigError(
@@ -62,6 +98,11 @@ def main(raw: DictConfig) -> None:
         resume_state = utils.read_resume_state(resume)
         # The run's own saved config (its planner as resolved when it started).
         cfg = utils.resumed_config(raw, resume_state["config"], overrides)
+        done = resume_state["iteration"] + bool((resume_state.get("partial") or {}).get("rounds"))
+        if cfg.env.iterations < done:
+            raise utils.ConfigError(
+                f"config value env.iterations={cfg.env.iterations} is invalid: the run in "
+                f"{run_dir} has done {done} iterations (more extend it)")
     elif raw.resume is True:
         raise utils.ConfigError(f"resume=true but {run_dir} holds no checkpoint to resume from")
     else:
@@ -69,6 +110,7 @@ def main(raw: DictConfig) -> None:
         # planner.profile: config.yaml, the hparams and the resume state hold the planner
         # that runs (--cfg job prints the config as composed, before this resolution).
         cfg = utils.new_run_config(raw, overrides)
+        restarted = (run_dir / "config.yaml").is_file()  # killed before its first checkpoint
     if cfg.video:
         utils.require_rendering("video=true")
     if cfg.collector.name == "ray":
@@ -76,129 +118,222 @@ def main(raw: DictConfig) -> None:
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
+
+    # Valid: only now does the run write to disk.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its storage notices are not ours
+    with utils.log_file(run_dir / "cee_us.log"), logging_redirect_tqdm():
+        log.info("run directory: %s", run_dir)
+        if restarted:
+            log.warning("%s holds a run that stopped before its first checkpoint: "
+                        "starting it again from the beginning", run_dir)
+            utils.truncate_csv_logs(run_dir / "logs", 0)
+        try:
+            run(cfg, run_dir, resume, resume_state, device, stop)
+        except stopping.StopRequested:  # during set-up (run saves a stop of its loop itself)
+            log.info("stopped during set-up: nothing new to save")
+            raise SystemExit(stop.exit_status) from None
+
+
+def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_state: dict | None,
+        device: torch.device, stop: stopping.StopSignals) -> None:
     utils.seed_everything(cfg.seed)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
-
-    # Environment, world model, intrinsic reward, model env and planner. With
-    # collector=single this process collects: env.num_envs envs in one batched env,
-    # planned for in one batched iCEM call per step. Scaled-out collectors build their
-    # own envs and planners in their workers; here `env` is one env for the specs, the
-    # metrics' constants and the video.
     single = cfg.collector.name == "single"
-    task: FreePlayTask = get_task(cfg.env.name, "free_play")
-    env = utils.make_collection_env(cfg.env.name, device=device, seed=cfg.seed,
-                                    num_envs=cfg.env.num_envs if single else 1,
-                                    max_episode_steps=cfg.env.episode_length,
-                                    **cfg.env.env_kwargs())
-    model = utils.make_world_model(cfg.model, env).to(device)
-    trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
-    reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
-    planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
-                                 seed=cfg.seed, compile=cfg.planner.compile,
-                                 matmul_dtype=cfg.planner.matmul_dtype)
+    episode_length = cfg.env.episode_length
+    steps_per_iteration = cfg.env.episodes_per_iteration * episode_length
+    # A round: one episode of every env (of every worker); a stop keeps the finished rounds.
+    round_steps = cfg.envs_per_iteration * episode_length
+    rounds_per_iteration = cfg.env.episodes_per_iteration // cfg.envs_per_iteration
 
-    steps_per_iteration = cfg.env.episodes_per_iteration * cfg.env.episode_length
-    total_steps = cfg.env.iterations * steps_per_iteration
-    buffer = TensorDictReplayBuffer(
-        # existsok: a resumed run refills the live storage from its checkpoint.
-        storage=LazyMemmapStorage(
-            total_steps, scratch_dir=run_dir / "buffer_storage", existsok=True
-        )
-    )
-    # A fixed held-out set for the model's test loss, collected once per run.
-    heldout = None
-    if cfg.heldout_episodes > 0:
-        heldout = task.heldout_episodes(cfg.heldout_episodes, cfg.heldout_seed,
-                                        max_episode_steps=cfg.env.episode_length,
-                                        **cfg.env.env_kwargs())
+    with stop.immediate():  # a stop during set-up has nothing to save
+        # Environment, world model, intrinsic reward, model env and planner. With
+        # collector=single this process collects: env.num_envs envs in one batched env,
+        # planned for in one batched iCEM call per step. Scaled-out collectors build their
+        # own envs and planners in their workers; here `env` is one env for the specs, the
+        # metrics' constants and the video.
+        task: FreePlayTask = get_task(cfg.env.name, "free_play")
+        env = utils.make_collection_env(cfg.env.name, device=device, seed=cfg.seed,
+                                        num_envs=cfg.env.num_envs if single else 1,
+                                        max_episode_steps=episode_length, **cfg.env.env_kwargs())
+        model = utils.make_world_model(cfg.model, env).to(device)
+        trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
+        reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
+        planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
+                                     seed=cfg.seed, compile=cfg.planner.compile,
+                                     matmul_dtype=cfg.planner.matmul_dtype)
+        # The live storage starts empty; a resumed run refills it from its checkpoint.
+        shutil.rmtree(run_dir / "buffer_storage", ignore_errors=True)
+        buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(
+            cfg.env.iterations * steps_per_iteration, scratch_dir=run_dir / "buffer_storage"))
+        # A fixed held-out set for the model's test loss, collected once per run.
+        heldout = None
+        if cfg.heldout_episodes > 0:
+            heldout = task.heldout_episodes(cfg.heldout_episodes, cfg.heldout_seed,
+                                            max_episode_steps=episode_length,
+                                            **cfg.env.env_kwargs())
 
-    start_iteration, history, logger_state, planner_state = 0, [], None, None
-    if resume_state is not None:
-        start_iteration, history, logger_state, planner_state = utils.load_resume_state(
-            resume, resume_state, model=model, trainer=trainer,
-            env=env if single else None, buffer=buffer,
-        )
-        utils.truncate_csv_logs(run_dir / "logs", start_iteration)
-    # The env and planner streams: the saved ones (an exact resume), else new ones.
-    seed = cfg.seed
-    if start_iteration > 0 and planner_state is None:
-        seed = utils.stream_seed(cfg.seed, start_iteration)
-        env.set_seed(seed)
-        planner.set_seed(seed)
-    logger = utils.make_logger(cfg, run_dir, logger_state)
-    if start_iteration == 0:
-        logger.log_hparams(utils.hparams(cfg))
+        at = utils.Resumed(iteration=0, rounds=0, stats={}, history=[], logger_state=None,
+                           planner_state=None)
+        if resume_state is not None:
+            at = utils.load_resume_state(resume, resume_state, model=model, trainer=trainer,
+                                         env=env if single else None, buffer=buffer)
+            utils.truncate_csv_logs(run_dir / "logs", at.iteration)
+            log.info("resuming after %d iterations%s", at.iteration,
+                     f" and {at.rounds} of {rounds_per_iteration} rounds of episodes"
+                     if at.rounds else "")
+        iteration, rounds, history = at.iteration, at.rounds, at.history
+        # The env and planner streams: the saved ones (an exact resume), else new ones.
+        seed = cfg.seed
+        if (iteration or rounds) and at.planner_state is None:
+            seed = utils.stream_seed(cfg.seed, iteration, rounds)
+            env.set_seed(seed)
+            planner.set_seed(seed)
+        logger = utils.make_logger(cfg, run_dir, at.logger_state)
+        if iteration == 0 and rounds == 0:
+            logger.log_hparams(utils.hparams(cfg))
 
-    # policy=random is the baseline for the interaction metrics: same loop, no planning.
-    policy = utils.PlanningPolicy(planner, model, reward) if cfg.policy == "icem" else None
-    specs = None if single else utils.worker_specs(
-        cfg, env, model if policy is not None else None, seed=seed, device=device)
-    collector = utils.make_collector(
-        cfg, env=env if single else None, policy=policy, specs=specs, device=device,
-        total_frames=(cfg.env.iterations - start_iteration) * steps_per_iteration,
-    )
-    if planner_state is not None:  # after the collector, which calls the policy once
-        planner.load_planning_state(planner_state)
-    progress = tqdm(
-        total=cfg.env.iterations, initial=start_iteration, desc=f"CEE-US {cfg.env.name}"
-    )
-    iteration = start_iteration
+        eta = progress.EtaModel(steps_per_iteration, cfg.env.iterations, trainer.steps_per_fit)
+        bar = progress.RunProgress(eta, f"CEE-US {cfg.env.name}", steps_done=len(buffer),
+                                   trained=iteration)
+
+        def after_env_step(envs: int) -> None:  # in-process collection: every step
+            bar.step(envs)
+            stop.check()
+
+        # policy=random is the baseline for the interaction metrics: same loop, no planning.
+        policy = utils.PlanningPolicy(planner, model, reward) if cfg.policy == "icem" else None
+        remaining_rounds = (cfg.env.iterations - iteration) * rounds_per_iteration - rounds
+        collector = None
+        if remaining_rounds > 0:
+            if single:
+                env.append_transform(utils.StepHook(after_env_step))
+            specs = None if single else utils.worker_specs(
+                cfg, env, model if policy is not None else None, seed=seed, device=device)
+            collector = utils.make_collector(
+                cfg, env=env if single else None, policy=policy, specs=specs, device=device,
+                frames_per_batch=round_steps, total_frames=remaining_rounds * round_steps)
+        if at.planner_state is not None:  # after the collector, which calls the policy once
+            planner.load_planning_state(at.planner_state)
+
+    # What a stop saves: the generators as the next round starts, the finished rounds.
+    boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+    stats = utils.CollectionStats(at.stats)
+    saved_at = (iteration, rounds) if resume_state is not None else None
     probe = utils.base_envs(env)[0]  # the metrics' env constants
     fingerprint = None if policy is None else utils.weights_fingerprint(model, reward)
-    t_collect = time.perf_counter()
-    for data in collector:
-        collect_time = time.perf_counter() - t_collect
-        planner_stats = utils.planning_metrics(data, cfg.collector.workers, fingerprint)
-        planned_with = fingerprint
-        buffer.extend(utils.flat_transitions(data).cpu())
+    rounds_iter = iter(collector) if collector is not None else None
+    try:
+        while iteration < cfg.env.iterations:
+            if rounds < rounds_per_iteration:  # ------------------------ collect a round
+                start = time.perf_counter()
+                # In-process, the env stops after the step (StepHook); workers' rounds are
+                # dropped at once.
+                with contextlib.nullcontext() if single else stop.immediate():
+                    data = next(rounds_iter)
+                seconds = time.perf_counter() - start
+                stats.add(data, seconds, cfg.collector.workers, fingerprint)
+                buffer.extend(utils.flat_transitions(data).cpu())
+                rounds += 1
+                bar.collected(len(buffer), data.numel(), seconds)
+                boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+                continue
 
-        t_train = time.perf_counter()
-        with utils.torch_threads(cfg.model.train.num_threads):  # the workers wait meanwhile
-            losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
-        train_time = time.perf_counter() - t_train
-        # Every worker plans the next iteration with the new weights and normalisers.
-        utils.push_weights(collector, policy)
-        fingerprint = None if policy is None else utils.weights_fingerprint(model, reward)
+            # ---------------------------------------------- train on all data so far
+            bar.training()
+            before = ({k: v.clone() for k, v in model.state_dict().items()},
+                      copy.deepcopy(trainer.state_dict()))
+            start = time.perf_counter()
+            try:
+                # A stop rolls the training back; the resumed run trains this iteration again.
+                with stop.immediate(), utils.torch_threads(cfg.model.train.num_threads):
+                    result = trainer.fit(buffer, held_out=heldout)  # the workers wait meanwhile
+            except stopping.StopRequested:
+                model.load_state_dict(before[0])
+                trainer.load_state_dict(before[1])
+                raise
+            train_time = time.perf_counter() - start
+            bar.trained_iteration(result.num_steps, train_time)
+            # Every worker plans the next iteration with the new weights and normalisers.
+            utils.push_weights(collector, policy)
+            planned_with = fingerprint
+            fingerprint = None if policy is None else utils.weights_fingerprint(model, reward)
 
-        interaction = task.interaction_metrics(probe, data, wall_check=cfg.wall_check)
-        metrics = {
-            **{f"interaction/{k}": v for k, v in interaction.items()},
-            **losses,
-            **planner_stats,
-            "time/simulation": collect_time - planner_stats["time/planning"],
-            "time/training": train_time,
-            "buffer_size": len(buffer),
-        }
-        # The weights this iteration planned with (the resume state keeps the history).
-        history.append({"iteration": iteration, **metrics, "weights_fingerprint": planned_with})
-        for name, value in metrics.items():
-            logger.log_scalar(name, value, step=iteration)
-        iteration += 1
-        last = iteration == cfg.env.iterations
-        if last or iteration % cfg.checkpoint_every == 0:
-            utils.save_checkpoint(
-                run_dir, iteration, config=cfg, history=history, model=model, trainer=trainer,
-                planner=planner if single else None, env=env if single else None,
-                buffer=buffer, logger=logger,
-            )
-        if last or iteration % cfg.plot_every == 0:
-            utils.plot_interaction(history, cfg.env.name, run_dir / "interaction_metrics.png")
-        progress.update(1)
-        progress.set_postfix(utils.short_postfix(metrics))
-        t_collect = time.perf_counter()
-    progress.close()
-    utils.shutdown_collector(collector)
+            # ------------------------------------------------------------- log
+            collected = buffer[iteration * steps_per_iteration:(iteration + 1) * steps_per_iteration]
+            interaction = task.interaction_metrics(probe, collected, wall_check=cfg.wall_check)
+            metrics = {
+                **{f"interaction/{k}": v for k, v in interaction.items()},
+                **utils.train_metrics(result),
+                **stats.metrics(),
+                "time/training": train_time,
+                "buffer_size": len(buffer),
+            }
+            # The weights this iteration planned with (the resume state keeps the history).
+            history.append({"iteration": iteration, **metrics, "weights_fingerprint": planned_with})
+            for name, value in metrics.items():
+                logger.log_scalar(name, value, step=iteration)
+            log.info(progress.iteration_line(iteration, cfg.env.iterations, metrics,
+                                             bar.remaining()))
+            iteration, rounds, stats = iteration + 1, 0, utils.CollectionStats()
+            boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+            last = iteration == cfg.env.iterations
+            if last or iteration % cfg.checkpoint_every == 0:
+                utils.save_checkpoint(run_dir, iteration, config=cfg, history=history, model=model,
+                                      trainer=trainer, rng=boundary, buffer=buffer, logger=logger)
+                saved_at = (iteration, 0)
+            if last or iteration % cfg.plot_every == 0:
+                utils.plot_interaction(history, cfg.env.name, run_dir / "interaction_metrics.png")
+    except stopping.StopRequested:
+        bar.close()
+        if collector is not None:
+            utils.shutdown_collector(collector)
+        if iteration == 0 and rounds == 0:
+            log.info("stopped before the first round of episodes finished: nothing to save")
+        else:
+            if saved_at != (iteration, rounds):  # the state the next round starts from
+                utils.save_checkpoint(
+                    run_dir, iteration, config=cfg, history=history, model=model, trainer=trainer,
+                    rng=boundary, buffer=buffer, logger=logger,
+                    partial={"rounds": rounds, "stats": stats.state_dict()})
+            log.info(stop_report(iteration, rounds, rounds_per_iteration,
+                                 dropped=bar.bar.n - len(buffer) if single else None))
+            log.info("resume with: python %s output_dir=%s", sys.argv[0], run_dir)
+        raise SystemExit(stop.exit_status) from None
+    bar.close()
+    if collector is not None:
+        utils.shutdown_collector(collector)
+    log.info("finished %d iterations (%d env steps) in %s; env.iterations=N with this "
+             "output_dir extends the run", iteration, len(buffer), run_dir)
 
-    if cfg.video:
+    if cfg.video and not stop.requested:
         # One env: the batched env's first, or a fresh one where workers collected.
         video_env = env if env.batch_size == () else utils.make_env(
             cfg.env.name, "free_play", device=device, seed=seed,
-            max_episode_steps=cfg.env.episode_length, **cfg.env.env_kwargs())
-        utils.record_video(video_env, planner, cfg.video_steps, run_dir / "free_play.gif", logger)
+            max_episode_steps=episode_length, **cfg.env.env_kwargs())
+        written = video.record_video(video_env, planner, cfg.video_steps, run_dir / "free_play",
+                                     logger)
+        log.info("video: %s", written)
         if video_env is not env:
             video_env.close()
     if not env.is_closed:  # the collector may have closed it
         env.close()
+
+
+def stop_report(iteration: int, rounds: int, rounds_per_iteration: int,
+                dropped: int | None) -> str:
+    """What a stopped run saved and what it dropped, in one line."""
+    text = f"stopped: saved {iteration} finished iterations"
+    if rounds == rounds_per_iteration:
+        text += f" and all episodes of iteration {iteration + 1}, whose training runs on resume"
+    elif rounds:
+        text += (f" and {rounds} of {rounds_per_iteration} rounds of episodes of iteration "
+                 f"{iteration + 1}")
+    if dropped is None:
+        text += "; the workers' unfinished episodes are dropped (collected anew on resume)"
+    elif dropped:
+        text += f"; dropped the {dropped} env steps of the unfinished episodes (collected again on resume)"
+    return text
 
 
 if __name__ == "__main__":

@@ -283,7 +283,7 @@ class RecipeConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     num_threads: int | None = 1  # torch CPU threads (null: torch's default, every core)
     video: bool = False
-    video_steps: int = 100
+    video_steps: int = 100  # frames: the reset state and video_steps - 1 steps
     planner: PlannerSection = field(default_factory=PlannerSection)
     output_dir: str = MISSING
 
@@ -303,7 +303,8 @@ class FreePlayConfig(RecipeConfig):
     env: Any = MISSING
     model: Any = MISSING
     policy: str = "icem"  # icem (CEE-US) | random (a baseline for the interaction metrics)
-    # auto: continue the run in output_dir if it holds one; true: require one; false: refuse one
+    # auto: continue the run in output_dir if it holds one; true: require one; false: refuse
+    # one; latest: continue the newest run of this env and model next to output_dir
     resume: bool | str = "auto"
     logger: str = "csv"  # csv | tensorboard | wandb
     wandb: WandbSection = field(default_factory=WandbSection)
@@ -321,7 +322,7 @@ class FreePlayConfig(RecipeConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _one_of(self, "policy", ("icem", "random"))
-        _one_of(self, "resume", ("auto", True, False))
+        _one_of(self, "resume", ("auto", True, False, "latest"))
         _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
         _one_of(self, "wall_check", ("position", "original"))
         _at_least(self, 1, "checkpoint_every", "plot_every")

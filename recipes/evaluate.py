@@ -72,8 +72,13 @@ def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig) ->
 
 @hydra.main(version_base="1.3", config_path="config", config_name="evaluate")
 def main(raw: DictConfig) -> None:
-    cfg: configs.EvaluateConfig = configs.load(raw)  # exits naming the key of a bad value
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
+    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+        evaluate(raw, out_dir)
+
+
+def evaluate(raw: DictConfig, out_dir: Path) -> None:
+    cfg: configs.EvaluateConfig = configs.load(raw)  # exits naming the key of a bad value
     torch.set_num_threads(cfg.worker_threads)
 
     # What to play: runs -> checkpoints x tasks x episodes, all checked before any plays.

@@ -138,7 +138,7 @@ class EpisodeWorker:
             self._players[key] = (net, env, planner, episode.checkpoint)
         env.set_seed(episode.seed)
         planner.set_seed(episode.seed)
-        planner.reset()
+        planner.reset_plan()
         with torch.no_grad():
             rollout = env.rollout(episode.steps, planner, break_when_any_done=False,
                                   callback=callback)
@@ -185,7 +185,7 @@ def describe_run(spec: str) -> dict[str, Any]:
     checkpoint, the method named after it. ``fixed_objects`` is the one
     object count a model handles (the MLP baseline's), else ``None``.
     """
-    from ceeus_torchrl.models import checkpoint_path
+    from ceeus_torchrl.models import checkpoint, checkpoint_path, read_checkpoint
 
     path = Path(spec)
     if path.is_dir() and (path / "config.yaml").is_file():
@@ -199,16 +199,12 @@ def describe_run(spec: str) -> dict[str, Any]:
                "method": method_name(saved.policy, saved.model.name),
                "checkpoints": {int(f.stem.rsplit("_", 1)[1]): str(f.resolve()) for f in files}}
     else:
-        file = checkpoint_path(spec)  # ValueError naming a missing file or pretrained name
+        file = checkpoint_path(spec)  # CheckpointError (a ValueError) naming the problem
         run = {"run": str(spec), "seed": None, "method": str(spec), "checkpoints": None,
                "file": str(file.resolve())}
     first = run.get("file") or next(iter(run["checkpoints"].values()))
-    try:
-        payload = torch.load(first, map_location="cpu", weights_only=True)
-        extra, config = payload.get("extra", {}), payload["config"]
-    except Exception as err:  # noqa: BLE001 - any failure means an unreadable checkpoint
-        raise ValueError(f"{first}: cannot be read as a world-model checkpoint "
-                         f"({type(err).__name__})") from None
+    payload = read_checkpoint(first, checkpoint.FORMAT, checkpoint.WHAT, keys=("config",))  # CheckpointError (a ValueError) naming the problem
+    extra, config = payload.get("extra", {}), payload["config"]
     if run["checkpoints"] is None:
         run["checkpoints"] = {extra.get("iteration"): run.pop("file")}
     return {**run, "env": extra.get("env"), "fixed_objects": config.get("num_objects")}

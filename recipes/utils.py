@@ -15,7 +15,7 @@ import os
 import shutil
 import time
 import warnings
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +32,7 @@ import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tensordict import TensorDict, TensorDictBase  # noqa: E402
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
+from torchrl.envs import Transform  # noqa: E402
 
 from ceeus_torchrl.tasks import get_task  # noqa: E402
 
@@ -50,6 +51,63 @@ class ConfigError(SystemExit):
     A ``SystemExit``: the recipe stops with this one line and exit status 1,
     without a traceback.
     """
+
+
+def remove_if_empty(folder: Path) -> None:
+    """Remove ``folder`` when it holds nothing (Hydra creates the run directory before the recipe starts)."""
+    with contextlib.suppress(OSError):
+        folder.rmdir()
+
+
+@contextlib.contextmanager
+def one_line_errors(run_dir: Path) -> Iterator[None]:
+    """Report any error of the block as one line; remove ``run_dir`` if it is still empty.
+
+    The recipes' own errors (:class:`ConfigError`, ``SystemExit``) already
+    are one line. Any other exception becomes ``error: Type: message`` with
+    exit status 1; ``HYDRA_FULL_ERROR=1`` shows the full traceback instead.
+    """
+    try:
+        yield
+    except BaseException as err:
+        remove_if_empty(run_dir)
+        if isinstance(err, SystemExit) or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        if isinstance(err, KeyboardInterrupt):
+            raise ConfigError("interrupted") from None
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ConfigError(f"error: {type(err).__name__}: {first} "
+                          "(HYDRA_FULL_ERROR=1 shows the traceback)") from None
+
+
+@contextlib.contextmanager
+def log_file(path: Path) -> Iterator[None]:
+    """Also write the recipe's log lines (logger ``cee_us``, INFO) to ``path``, as they happen."""
+    import logging
+
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%Y-%m-%d %H:%M:%S"))
+    logger = logging.getLogger("cee_us")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+
+
+def latest_run(parent: Path, env: str, model: str) -> Path | None:
+    """The run in ``parent`` of ``env`` and ``model`` whose checkpoint is newest (``resume=latest``)."""
+    found = []
+    for run_dir in parent.iterdir() if parent.is_dir() else ():
+        folder = find_resume_state(run_dir) if run_dir.is_dir() else None
+        if folder is None or not (run_dir / "config.yaml").is_file():
+            continue
+        saved = OmegaConf.load(run_dir / "config.yaml")
+        if OmegaConf.select(saved, "env.name") == env and OmegaConf.select(saved, "model.name") == model:
+            found.append(((folder / "state.pt").stat().st_mtime, run_dir))
+    return max(found)[1] if found else None
 
 
 def hparams(cfg: configs.RecipeConfig) -> dict[str, object]:
@@ -111,16 +169,6 @@ def plot_history(history: list[dict], keys: Iterable[str], path: Path, title: st
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     os.replace(tmp, path)
-
-
-def save_gif(frames: list[np.ndarray], path: Path, fps: int = 25) -> None:
-    """Save RGB frames as an animated GIF (Pillow ships with matplotlib)."""
-    from PIL import Image
-
-    images = [Image.fromarray(frame) for frame in frames]
-    images[0].save(
-        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
-    )
 
 
 # ------------------------------------------------------------------ factories
@@ -274,20 +322,25 @@ def env_seeds(env: EnvBase, seed: int, count: int) -> list[int]:
     return seeds
 
 
-def stream_seed(seed: int, start_iteration: int) -> int:
+def stream_seed(seed: int, start_iteration: int, rounds: int = 0) -> int:
     """The seed of the env and planner streams of a run segment that starts at ``start_iteration``.
 
     ``seed`` for a new run. A resumed run whose streams were not saved (a
     scaled-out collector's live in its workers) starts new streams from
-    ``(seed, start_iteration)`` rather than replaying iteration 0's episodes.
+    ``(seed, start_iteration)``, or ``(seed, start_iteration, rounds)`` when
+    it resumes after ``rounds`` rounds of episodes of that iteration, rather
+    than replaying episodes already collected.
 
     Examples:
         >>> stream_seed(3, 0), stream_seed(3, 5) == stream_seed(3, 5) != stream_seed(3, 6)
         (3, True)
+        >>> stream_seed(3, 5) != stream_seed(3, 5, rounds=1)
+        True
     """
-    if start_iteration == 0:
+    if start_iteration == 0 and rounds == 0:
         return int(seed)
-    return int(np.random.SeedSequence([int(seed), int(start_iteration)]).generate_state(1)[0])
+    entropy = [int(seed), int(start_iteration), *([int(rounds)] if rounds else [])]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 @dataclasses.dataclass
@@ -315,6 +368,13 @@ class WorkerSpec:
 
 def worker_env(spec: WorkerSpec) -> EnvBase:
     """A worker's collection env (TorchRL calls it in the worker, which it sets to ``spec.threads``)."""
+    import multiprocessing
+    import signal
+
+    if multiprocessing.parent_process() is not None:
+        # A local worker process: Ctrl-C reaches the whole process group, but only the
+        # recipe decides how to stop (it saves, then shuts the workers down).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(spec.threads)
     return make_collection_env(spec.env, device=spec.device, seed=spec.env_seed,
                                num_envs=spec.num_envs, max_episode_steps=spec.episode_length,
@@ -394,8 +454,13 @@ def ray_init_config(section: configs.RaySection, cpus: int, threads: int) -> dic
 
 def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
                    policy: PlanningPolicy | None, specs: list[WorkerSpec] | None,
-                   total_frames: int, device: torch.device) -> BaseCollector:
-    """The collector of ``cfg.collector`` for one iteration's frames per batch.
+                   total_frames: int, device: torch.device,
+                   frames_per_batch: int | None = None) -> BaseCollector:
+    """The collector of ``cfg.collector``, ``frames_per_batch`` frames per batch (default: an iteration's).
+
+    The recipe collects one round of episodes per batch (an episode of every
+    env, ``cfg.envs_per_iteration * cfg.env.episode_length`` frames), so that a
+    stopped run keeps the rounds it finished.
 
     ``single``: TorchRL's ``Collector`` over ``env`` with ``policy`` in this
     process. ``multisync``: ``MultiSyncCollector`` with one process per
@@ -407,7 +472,7 @@ def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
     """
     from torchrl.collectors import Collector, MultiSyncCollector, RandomPolicy
 
-    frames = cfg.env.episodes_per_iteration * cfg.env.episode_length
+    frames = frames_per_batch or cfg.env.episodes_per_iteration * cfg.env.episode_length
     name = cfg.collector.name
     if name == "single":
         return Collector(env, policy if policy is not None else RandomPolicy(env.full_action_spec),
@@ -601,6 +666,57 @@ def planning_metrics(data: TensorDictBase, parallel: int, fingerprint: int | Non
     return out
 
 
+class CollectionStats:
+    """The collection metrics of one iteration, summed over its batches of episodes.
+
+    An iteration is collected in rounds (one episode per env); a stopped run
+    saves the rounds collected so far with :meth:`state_dict`, so the resumed
+    iteration logs the metrics of all its episodes.
+    """
+
+    SUMMED = ("seconds", "time/planning", "planner/nan_costs", "collector/stale_weight_steps")
+
+    def __init__(self, state: Mapping[str, float] | None = None) -> None:
+        self.values: dict[str, float] = dict(state or {})
+
+    def add(self, data: TensorDictBase, seconds: float, parallel: int,
+            fingerprint: int | None) -> None:
+        """Add one round: its collected ``data`` and wall ``seconds`` (:func:`planning_metrics`)."""
+        metrics = {"seconds": seconds, **planning_metrics(data, parallel, fingerprint)}
+        self.values["rounds"] = self.values.get("rounds", 0) + 1
+        for key, value in metrics.items():
+            self.values[key] = self.values.get(key, 0.0) + value
+
+    def metrics(self) -> dict[str, float]:
+        """The iteration's metrics: sums, the mean best cost, and the simulation time."""
+        out = {k: v for k, v in self.values.items() if k in self.SUMMED}
+        if "planner/best_trajectory_cost" in self.values:  # rounds are of equal size
+            out["planner/best_trajectory_cost"] = (self.values["planner/best_trajectory_cost"]
+                                                   / self.values["rounds"])
+        out["time/simulation"] = out.pop("seconds", 0.0) - out.get("time/planning", 0.0)
+        return out
+
+    def state_dict(self) -> dict[str, float]:
+        return dict(self.values)
+
+
+class StepHook(Transform):
+    """A transform that calls ``callback(number of envs stepped)`` after every env step.
+
+    Appended to the in-process collection env, it moves the progress bar and
+    raises :class:`~stopping.StopRequested` after the step during which a
+    stop was asked for (its ``callback`` does both).
+    """
+
+    def __init__(self, callback: Callable[[int], None]) -> None:
+        super().__init__()
+        self.callback = callback
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self.callback(max(1, next_tensordict.batch_size.numel()))
+        return next_tensordict
+
+
 # ------------------------------------------------------------------ free play
 def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
     keys = sorted(k for k in history[-1] if k.startswith("interaction/"))
@@ -614,30 +730,6 @@ def short_postfix(metrics: Mapping[str, float]) -> dict[str, str]:
     return {label: f"{metrics[key]:.3g}" for key, label in shown.items() if key in metrics}
 
 
-def record_video(env, policy, steps: int, path: Path, logger=None) -> None:
-    """Run ``policy`` for ``steps`` steps, render every frame, save a GIF (and log it).
-
-    Rendering needs a GL backend: ``MUJOCO_GL=egl`` (the default picked at import
-    when libEGL exists) or ``osmesa``.
-    """
-    frames = []
-
-    def render(env_, td):
-        frames.append(env_.base_env.render())
-
-    if hasattr(policy, "reset"):
-        policy.reset()
-    env.rollout(steps, policy, callback=render, break_when_any_done=False)
-    save_gif(frames, path)
-    # The GIF is the CSV logger's video; the others get the frames too (CSVLogger
-    # would need torchcodec to write its MP4).
-    from torchrl.record.loggers import CSVLogger
-
-    if logger is not None and not isinstance(logger, CSVLogger):
-        video = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).unsqueeze(0)
-        logger.log_video(path.stem, video)
-
-
 # --------------------------------------------------------------- checkpoints
 RESUME_DIR = "resume"
 
@@ -647,10 +739,16 @@ def _numpy_state_to_tensors(state: tuple) -> tuple:
     return (name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(cached))
 
 
-def _rng_state(env, planner) -> dict:
+def rng_snapshot(env, planner) -> dict:
+    """Every generator's state now (a copy): global, each env's and the planner's.
+
+    Taken after every round of episodes, it is what a run stopped before the
+    next round saves, so that the resumed run draws the same episodes.
+    """
+    import copy
     import random
 
-    return {
+    return copy.deepcopy({
         "torch": torch.get_rng_state(),
         # numpy's state holds an array: stored as a tensor so weights_only loading works.
         "numpy": _numpy_state_to_tensors(np.random.get_state()),
@@ -660,7 +758,7 @@ def _rng_state(env, planner) -> dict:
         # the envs and planners live in scaled-out workers and are not saved.
         "env": None if env is None else [e.last_reset_rng_state for e in base_envs(env)],
         "planner": None if planner is None else planner.planning_state(),
-    }
+    })
 
 
 def _set_rng_state(state: Mapping, env) -> bool:
@@ -684,45 +782,51 @@ def _set_rng_state(state: Mapping, env) -> bool:
     return True
 
 
-def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayConfig, history, model,
-                    trainer, planner, env, buffer, logger=None) -> None:
+def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayConfig, history,
+                    model, trainer, rng: dict, buffer, logger=None,
+                    partial: Mapping[str, Any] | None = None) -> None:
     """Write the world-model checkpoint and the full resume state, both atomically.
 
     ``checkpoints/model_iter_XXXX.pt`` (kept for every checkpoint, for zero-shot
     evaluation of intermediate models) and ``checkpoints/model_latest.pt`` hold
     the model with its normalisers (``model_iter_0250.pt`` is the model after
     250 iterations, the original's ``checkpoints_249``). ``resume/`` holds
-    the resolved config and everything an exact resume
-    needs: optimiser, planner state, all RNG states (each env's of a batched
-    env), the iteration counter, the metric history and the replay buffer;
-    ``env`` and ``planner`` are ``None`` for scaled-out collectors, whose
-    envs and planners live in their workers. It is written to ``resume.tmp/`` and
-    swapped in by renames, so a crash at any point leaves a complete previous
-    checkpoint (``resume/`` or, mid-swap, ``resume.old/``).
+    the resolved config and everything an exact resume needs: optimiser, the
+    generators of :func:`rng_snapshot` ``rng`` (each env's of a batched env and
+    the planner's; ``None`` for scaled-out collectors, whose envs and planners
+    live in their workers), the iteration counter, the metric history and the
+    replay buffer. ``partial``: a run stopped inside iteration ``iteration``
+    (``{"rounds": rounds of episodes collected, "stats": CollectionStats.state_dict()}``;
+    all rounds collected means its training is pending); then only ``resume/``
+    is written. It is written to ``resume.tmp/`` and swapped in by renames, so
+    a crash at any point leaves a complete previous checkpoint (``resume/``
+    or, mid-swap, ``resume.old/``).
     """
     from ceeus_torchrl.models import atomic_torch_save, save_world_model
 
-    ckpt_dir = run_dir / "checkpoints"
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
     env_name = config.env.name
-    extra = {"env": env_name, "iteration": iteration}
-    save_world_model(ckpt_dir / f"model_iter_{iteration:04d}.pt", model, extra=extra)
-    shutil.copyfile(ckpt_dir / f"model_iter_{iteration:04d}.pt", ckpt_dir / ".model_latest.tmp")
-    os.replace(ckpt_dir / ".model_latest.tmp", ckpt_dir / "model_latest.pt")
+    if partial is None:
+        ckpt_dir = run_dir / "checkpoints"
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        extra = {"env": env_name, "iteration": iteration}
+        save_world_model(ckpt_dir / f"model_iter_{iteration:04d}.pt", model, extra=extra)
+        shutil.copyfile(ckpt_dir / f"model_iter_{iteration:04d}.pt", ckpt_dir / ".model_latest.tmp")
+        os.replace(ckpt_dir / ".model_latest.tmp", ckpt_dir / "model_latest.pt")
 
     tmp, final, old = (run_dir / f"{RESUME_DIR}{s}" for s in (".tmp", "", ".old"))
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     state = {
-        "format": "ceeus_torchrl/free_play_resume/1",
+        "format": RESUME_FORMAT,
         "env": env_name,
         "config": dataclasses.asdict(config),
         "iteration": iteration,
+        "partial": None if partial is None else dict(partial),
         "history": history,
         "model": model.state_dict(),
         "trainer": trainer.state_dict(),
-        "rng": _rng_state(env, planner),
+        "rng": rng,
         "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
     }
     atomic_torch_save(state, tmp / "state.pt")
@@ -734,6 +838,10 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
     os.replace(tmp, final)
     if old.exists():
         shutil.rmtree(old)
+
+
+RESUME_FORMAT = "ceeus_torchrl/free_play_resume/1"
+"""The resume state's format (``partial`` is absent in the checkpoints of older versions)."""
 
 
 RESUMABLE_KEYS = (
@@ -780,7 +888,9 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
 
     A resumed run keeps its own settings, its planner as resolved when the run
     started, so they need not be typed again. The command line may change only
-    ``RESUMABLE_KEYS``: each other key it names (``seed=3``) must keep the run's
+    ``RESUMABLE_KEYS``, and ``env.iterations`` when it names it (a run extended
+    with more iterations; the caller checks that it is not fewer than the run
+    has done): each other key it names (``seed=3``) must keep the run's
     value, and with a group option (``env=``, ``model=``, ``model_preset=``,
     ``budget=``: it names no single key but sets many) the whole config it
     composes, checked and resolved as a new run's, must be the run's, as when
@@ -790,13 +900,15 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
     overrides = list(overrides)
     current, old = flat_config(cfg), flat_config(dict(saved))
     named = configs.named_keys(overrides)
+    extend = EXTENDABLE_KEY in named
     if not named <= current.keys():  # a group option: every key, the planner resolved
         current = flat_config(new_run_config(cfg, overrides))
         named = current.keys() | old.keys()
     conflicts = [
         f"{key}: the run has {old.get(key)!r}, the command line gives {current.get(key)!r}"
         for key in sorted(named)
-        if not _resumable(key) and current.get(key) != old.get(key)
+        if not _resumable(key) and not (extend and key == EXTENDABLE_KEY)
+        and current.get(key) != old.get(key)
     ]
     if conflicts:
         raise ConfigError(
@@ -807,9 +919,13 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
         merged = configs.free_play_node(saved)
     except Exception as err:  # noqa: BLE001 - any mismatch means an older recipe's run
         raise ConfigError(f"the run's saved config does not fit this recipe: {err}") from err
-    for key in RESUMABLE_KEYS:
+    for key in RESUMABLE_KEYS + ((EXTENDABLE_KEY,) if extend else ()):
         OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False)
     return configs.load(merged)
+
+
+EXTENDABLE_KEY = "env.iterations"
+"""The one run setting a resumed run may raise: more iterations extend a run."""
 
 
 def _resumable(key: str) -> bool:
@@ -827,40 +943,70 @@ def find_resume_state(run_dir: Path) -> Path | None:
 
 
 def read_resume_state(folder: Path) -> dict:
-    """Load and check ``folder/state.pt``; a clear error when it is corrupt."""
+    """Load and check ``folder/state.pt``; one clear line when it is unfit (any way)."""
+    from ceeus_torchrl.models import CheckpointError, read_checkpoint
+
     try:
-        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise ConfigError(f"the resume checkpoint {folder / 'state.pt'} is corrupt "
-                          f"({type(err).__name__})") from err
-    if not isinstance(state, dict) or state.get("format") != "ceeus_torchrl/free_play_resume/1":
-        raise ConfigError(f"{folder / 'state.pt'} is not a ceeus_torchrl free-play checkpoint")
-    return state
+        return read_checkpoint(folder / "state.pt", RESUME_FORMAT,
+                               "ceeus_torchrl free-play resume state",
+                               keys=("config", "iteration", "model", "trainer", "rng"))
+    except CheckpointError as err:
+        raise ConfigError(f"cannot resume: {err}") from None
 
 
-def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env,
-                      buffer) -> tuple[int, list[dict], dict | None, dict | None]:
+@dataclasses.dataclass
+class Resumed:
+    """Where a resumed run goes on (:func:`load_resume_state`)."""
+
+    iteration: int
+    """Iterations finished (and trained)."""
+    rounds: int
+    """Rounds of episodes of iteration ``iteration`` already collected (0: none)."""
+    stats: dict
+    """Their :class:`CollectionStats` state."""
+    history: list[dict]
+    logger_state: dict | None
+    planner_state: dict | None
+    """``None`` where the envs' generators could not be restored (see :func:`load_resume_state`)."""
+
+
+def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env, buffer) -> Resumed:
     """Restore a run from its resume ``state`` (all but the planner, see below).
 
     ``env``: the in-process collection env (``None`` for scaled-out
-    collectors, whose envs live in their workers).
+    collectors, whose envs live in their workers). ``buffer``'s storage may
+    be larger than the saved one (a run extended with more iterations).
 
     Returns:
-        The next iteration, the metric history, the logger state and the
-        planner state, ``None`` where the envs' generators could not be
-        restored (the run was collected by workers, or ``env`` is ``None``):
-        then the resumed run is not exact and draws new streams
-        (:func:`stream_seed`). Restore the planner with
+        Where the run goes on. Its ``planner_state`` is ``None`` where the
+        envs' generators could not be restored (the run was collected by
+        workers, or ``env`` is ``None``): then the resumed run is not exact
+        and draws new streams (:func:`stream_seed`). Restore the planner with
         ``load_planning_state`` only after building the collector: the
         collector runs the policy once when it is built, which would advance
         the restored generators.
     """
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
     model.load_state_dict(state["model"])
     trainer.load_state_dict(state["trainer"])
     exact = _set_rng_state(state["rng"], env)
-    buffer.loads(folder / "buffer")
-    planner = state["rng"]["planner"] if exact else None
-    return state["iteration"], list(state["history"]), state["logger"], planner
+    saved = state["config"]["env"]
+    saved_size = saved["iterations"] * saved["episodes_per_iteration"] * saved["episode_length"]
+    if saved_size == buffer.storage.max_size:
+        buffer.loads(folder / "buffer")
+    else:  # extended: the saved transitions, in order, into the larger storage
+        scratch = folder.parent / "buffer_storage.extend"
+        shutil.rmtree(scratch, ignore_errors=True)
+        old = TensorDictReplayBuffer(storage=LazyMemmapStorage(saved_size, scratch_dir=scratch))
+        old.loads(folder / "buffer")
+        buffer.extend(old[:len(old)])
+        del old
+        shutil.rmtree(scratch, ignore_errors=True)
+    partial = state.get("partial") or {"rounds": 0, "stats": {}}
+    return Resumed(iteration=state["iteration"], rounds=partial["rounds"], stats=partial["stats"],
+                   history=list(state["history"]), logger_state=state["logger"],
+                   planner_state=state["rng"]["planner"] if exact else None)
 
 
 def truncate_csv_logs(log_dir: Path, start_iteration: int) -> None:

@@ -27,6 +27,7 @@ from pathlib import Path
 import configs
 import evaluation
 import hydra
+import video
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -40,6 +41,12 @@ configs.register_zero_shot()
 
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
 def main(raw: DictConfig) -> None:
+    out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
+    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+        zero_shot(raw, out_dir)
+
+
+def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     cfg: configs.ZeroShotConfig = configs.load(raw)  # exits naming the key of a bad value
     task = get_task(cfg.env, cfg.task.name)
     # The planner after planner.profile, resolved once, so config.yaml holds what runs
@@ -47,10 +54,8 @@ def main(raw: DictConfig) -> None:
     cfg = configs.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
     if cfg.video:
         utils.require_rendering("video=true")
-    out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     device = utils.resolve_device(cfg.device)
     utils.seed_everything(cfg.seed)
-    OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
 
     # The episodes: episode e has seed cfg.seed + e, as in evaluate.py.
     spec = cfg.task_spec()
@@ -64,6 +69,7 @@ def main(raw: DictConfig) -> None:
         model = worker.model(str(path), spec)
     except ValueError as err:
         raise utils.ConfigError(f"checkpoint error: {err}") from None
+    OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
     episodes = [evaluation.Episode(str(path), model.config["class"], str(path), None,
                                    model.checkpoint_extra.get("iteration"), spec, e,
                                    cfg.seed + e, steps) for e in range(cfg.episodes)]
@@ -77,7 +83,7 @@ def main(raw: DictConfig) -> None:
               for e in tqdm(episodes, desc=f"zero-shot {cfg.task.name}")]
     worker.close()
     if frames:
-        utils.save_gif(frames, out_dir / f"{cfg.task.name}.gif")
+        video.save_video(frames, out_dir / cfg.task.name)  # MP4 where TorchRL can, else GIF
 
     mean, stderr = evaluation.mean_stderr(scores)
     result = {

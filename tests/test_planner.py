@@ -419,7 +419,7 @@ def test_cost_best_plans_sensibly(profile):
 
 
 def test_state_reset_at_episode_start():
-    """``is_init`` and ``reset()`` forget the warm start; without them it carries over."""
+    """``is_init`` and ``reset_plan()`` forget the warm start; without them it carries over."""
     s0 = start_td()
     s1 = start_td()
     s1["pos"] = torch.tensor([0.3, -0.2])
@@ -438,22 +438,22 @@ def test_state_reset_at_episode_start():
     torch.testing.assert_close(third_action(s1, True), third_action(s1b, True))
     # ...but without it the warm start carries over.
     assert not torch.allclose(third_action(s1, False), third_action(s1b, False))
-    # reset() does the same as is_init.
+    # reset_plan() does the same as is_init.
     planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=7)
     planner(s0.clone())
     planner(s1.clone())
-    planner.reset()
+    planner.reset_plan()
     torch.testing.assert_close(planner(s0.clone())["action"], third_action(s1b, True))
 
 
 def test_partial_reset_in_batch():
-    """reset(mask) resets the warm start and elites of the masked envs only."""
+    """reset_plan(mask) resets the warm start and elites of the masked envs only."""
     planner = ICEMPlanner(FastPointMassEnv(), **SMALL, seed=0)
     td = start_td((2,), offset=0.3)
     planner(td.clone())
     assert bool(planner.planning_state()["has_elites"].all())
     td["is_init"] = torch.tensor([[True], [False]])
-    planner.reset(td["is_init"])
+    planner.reset_plan(td["is_init"])
     state = planner.planning_state()
     assert state["has_elites"].tolist() == [False, True]
     assert torch.equal(state["mean"][0], torch.zeros(12, 2))
@@ -542,14 +542,14 @@ def test_collector_policy_with_init_tracker():
         FastPointMassEnv(), planning_horizon=5, num_samples=8, num_elites=3, seed=0
     )
     resets: list[bool] = []
-    original = planner.reset
+    original = planner.reset_plan
 
     def spy(mask=None):
         if mask is not None:
             resets.append(bool(mask.any()))
         original(mask)
 
-    planner.reset = spy
+    planner.reset_plan = spy
     collector = Collector(env, planner, frames_per_batch=8, total_frames=8)
     for batch in collector:
         assert batch["action"].shape == (8, 2)
@@ -597,10 +597,10 @@ def test_compile_options_reach_torch_compile(monkeypatch):
     td = start_td()
     torch.testing.assert_close(planner(td.clone())["action"], eager(td.clone())["action"])
     assert len(calls) == 2 * 4  # iterations x horizon steps
-    # The env.rollout path has no step to compile: asking for it is an error, not a no-op.
+    # The env.rollout path has no step to compile: asking for it warns, then plans eagerly.
     assert not ICEMPlanner(PointMassModelEnv(), **tiny).compiled
-    with pytest.raises(ValueError, match="compile needs an env that implements ImaginationEnv"):
-        ICEMPlanner(PointMassModelEnv(), **tiny, compile=True)
+    with pytest.warns(UserWarning, match="PointMassModelEnv does not implement ImaginationEnv"):
+        assert not ICEMPlanner(PointMassModelEnv(), **tiny, compile=True).compiled
 
 
 def test_config_must_be_an_icem_config():

@@ -463,7 +463,9 @@ def test_render_headless():
         image = env.render(height=48, width=64, camera="top")
         assert image.shape == (48, 64, 3) and image.dtype == np.uint8
         assert image.std() > 5  # not a blank frame
-        free = env.render(height=48, width=64)  # the free camera
+        free = env.render(height=48, width=64, camera=-1)  # MuJoCo's free camera
         assert free.shape == (48, 64, 3)
+        overview = env.render(height=48, width=64)  # the default: the overview camera
+        assert overview.shape == (48, 64, 3) and overview.std() > 5
     finally:
         env.close()

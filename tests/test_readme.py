@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 from test_recipe_config import _load
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+QUICK = re.findall(r"^(python recipes/\w+\.py [^#\n]*?)\s+# quick$", README.read_text(), flags=re.M)
 COMMANDS = [
     (match[1], " ".join(match[2].split()))
     for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate)\.py([^`#\n]*)",
@@ -42,6 +47,18 @@ def test_readme_add_your_own_task_example_runs(capsys):
         unregister_task("playground", "spread")
 
 
+def test_readme_world_model_loop_trains_from_a_replay_buffer(capsys):
+    """The "Training the world model from your own TorchRL loop" example runs and trains."""
+    text = README.read_text()
+    section = text[text.index("## Training the world model from your own TorchRL loop"):]
+    block = re.search(r"```python\n(.*?)```", section, flags=re.S)[1]
+    namespace: dict = {}
+    exec(compile(block, str(README), "exec"), namespace)
+    member_loss = namespace["out"]["member_loss"]
+    assert member_loss.shape == (5,) and bool(member_loss.isfinite().all())
+    assert "tensor(" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("recipe,args", COMMANDS, ids=[f"{r} {a}".strip() for r, a in COMMANDS])
 def test_readme_recipe_command_lines_are_valid(recipe, args):
     # Hydra's flags aside; a --multirun sweep is checked at its first value (a list is one value).
@@ -54,6 +71,25 @@ def test_readme_lists_the_recipe_commands():
     assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
     assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
     assert len([c for c in COMMANDS if c[0] == "evaluate"]) >= 6
+
+
+@pytest.mark.slow
+def test_readme_quick_commands_work_when_copied(tmp_path):
+    """The README's commands marked ``# quick`` run, in order, as a user copies them.
+
+    In a fresh folder with this checkout's ``recipes/`` (a user runs them from
+    the checkout's root; the copy keeps ``runs/`` out of it), each one's
+    outputs feeding the next.
+    """
+    assert len(QUICK) >= 3, QUICK
+    (tmp_path / "recipes").symlink_to(ROOT / "recipes")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    for line in QUICK:
+        args = shlex.split(line)
+        proc = subprocess.run([sys.executable, *args[1:]], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, f"{line}\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    assert (tmp_path / "runs" / "evaluate" / "smoke" / "results.md").is_file()
 
 
 if __name__ == "__main__":

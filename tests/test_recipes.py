@@ -60,7 +60,8 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
     assert (scalars / "train" / "loss.csv").is_file()
     assert (scalars / "heldout" / "loss.csv").is_file()
     if HAS_GL:
-        assert (run / "free_play.gif").stat().st_size > 1000
+        video = next(run.glob("free_play.*"))  # MP4 where TorchRL can write it, else GIF
+        assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 1000
     state = load_state(run / "resume" / "state.pt")
     assert state["iteration"] == 2
     assert len(state["history"]) == 2
@@ -266,7 +267,7 @@ def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
     bad.write_bytes(b"not a checkpoint")
     proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
                       f"output_dir={tmp_path / 'zs'}", check=False)
-    assert proc.returncode != 0 and "cannot be read (corrupt" in proc.stderr
+    assert proc.returncode != 0 and "is truncated or corrupt" in proc.stderr
     assert "Traceback" not in proc.stderr  # one clear line, no stack trace
 
     run = tmp_path / "run"

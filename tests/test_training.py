@@ -13,10 +13,10 @@ from ceeus_torchrl.models import (
     EnsembleTrainer,
     GNNEnsemble,
     MLPEnsemble,
+    member_losses,
     read_transitions,
 )
 from ceeus_torchrl.models.layers import relu_from_output
-from ceeus_torchrl.models.training import member_losses
 
 
 def _transitions(num: int, n: int = 3, seed: int = 0) -> TensorDict:

@@ -4,12 +4,18 @@
 common: the object-centric ``Composite`` specs, action validation, fixed-length
 episodes, seeding with the env's own generator and headless rendering. A
 subclass builds its MuJoCo model and implements four small hooks.
+
+:func:`framing_camera` computes the pose of a fixed camera that keeps given
+world points in view; both envs use it for their ``"overview"`` camera, the
+default camera of :meth:`ObjectCentricMujocoEnv.render`.
 """
 
 from __future__ import annotations
 
 import abc
 import copy
+import math
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -20,6 +26,147 @@ from torchrl.envs import EnvBase
 
 from ceeus_torchrl.keys import SUCCESS
 from ceeus_torchrl.tasks import Task
+
+RENDER_SIZE: tuple[int, int] = (480, 640)
+"""Default ``(height, width)`` of :meth:`ObjectCentricMujocoEnv.render`: MuJoCo's
+default offscreen framebuffer (640 x 480), so no scene has to enlarge it."""
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Pose of a fixed MuJoCo camera in world coordinates.
+
+    Attributes:
+        pos: camera position ``[3]``.
+        xyaxes: the camera's x (image right) and y (image up) axes ``[6]``, as
+            MJCF's ``xyaxes``; the camera looks along the negative z axis.
+        fovy: vertical field of view in degrees.
+    """
+
+    pos: np.ndarray
+    xyaxes: np.ndarray
+    fovy: float
+
+    @property
+    def forward(self) -> np.ndarray:
+        """Unit viewing direction ``[3]``."""
+        right, up = self.xyaxes[:3], self.xyaxes[3:]
+        return np.cross(up, right)
+
+    @property
+    def quat(self) -> np.ndarray:
+        """Orientation as a MuJoCo quaternion ``(w, x, y, z)``."""
+        # The columns of the camera frame in world coordinates: x, y and z = -forward.
+        mat = np.column_stack([self.xyaxes[:3], self.xyaxes[3:], -self.forward])
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, mat.reshape(-1))
+        return quat
+
+    def project(self, points: np.ndarray, aspect: float) -> np.ndarray:
+        """Image coordinates ``[..., 2]`` of world points, in [-1, 1] inside the frame.
+
+        ``(-1, -1)`` is the bottom-left corner and ``(1, 1)`` the top-right of an
+        image whose width is ``aspect`` times its height (points behind the
+        camera give meaningless values).
+        """
+        rel = np.asarray(points, dtype=np.float64) - self.pos
+        depth = rel @ self.forward
+        tan_y = math.tan(math.radians(self.fovy) / 2.0)
+        u = (rel @ self.xyaxes[:3]) / (depth * tan_y * aspect)
+        v = (rel @ self.xyaxes[3:]) / (depth * tan_y)
+        return np.stack([u, v], axis=-1)
+
+    def mjcf(self, name: str) -> str:
+        """The ``<camera>`` element of this pose."""
+        pos = " ".join(f"{v:.5f}" for v in self.pos)
+        axes = " ".join(f"{v:.5f}" for v in self.xyaxes)
+        return f'<camera name="{name}" pos="{pos}" xyaxes="{axes}" fovy="{self.fovy:g}"/>'
+
+
+def framing_camera(
+    points: np.ndarray,
+    radii: np.ndarray | float = 0.0,
+    *,
+    azimuth: float,
+    elevation: float,
+    fovy: float = 45.0,
+    aspect: float = RENDER_SIZE[1] / RENDER_SIZE[0],
+    margin: float = 0.05,
+) -> CameraPose:
+    """The closest camera, looking from a given direction, that sees all ``points``.
+
+    The viewing direction follows ``mujoco.MjvCamera``: ``azimuth`` (degrees,
+    about +z from +x) and ``elevation`` (degrees, negative looks down). The
+    camera is centred on the image of the points and moved as close as
+    possible while every point, with a ball of its radius around it, stays
+    inside the frame less ``margin`` of the half-frame on each side.
+
+    Args:
+        points: ``[K, 3]`` world points that must be in view.
+        radii: ``[K]`` (or one) radius of the ball around each point that must be
+            in view too (e.g. a geom's bounding sphere); 0: just the points.
+        azimuth: heading of the viewing direction in degrees.
+        elevation: pitch of the viewing direction in degrees, in (-90, 90).
+        fovy: vertical field of view in degrees.
+        aspect: width / height of the images the camera renders.
+        margin: fraction of the half-frame kept free on each side.
+
+    Returns:
+        The camera pose.
+
+    Examples:
+        A 2 x 1 m rectangle seen from behind and above fills the frame's
+        width less the margin, centred:
+
+        >>> corners = np.array([[x, y, 0.0] for x in (-1, 1) for y in (-0.5, 0.5)])
+        >>> pose = framing_camera(corners, azimuth=90.0, elevation=-60.0)
+        >>> u, v = pose.project(corners, aspect=4 / 3).T
+        >>> round(float(u.min()), 3), round(float(u.max()), 3)
+        (-0.95, 0.95)
+        >>> round(float(v.min() + v.max()), 3)  # centred vertically too
+        0.0
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    radii = np.broadcast_to(np.asarray(radii, dtype=np.float64), points.shape[:1])
+    if not -90.0 < elevation < 90.0:
+        raise ValueError(f"elevation must be in (-90, 90) degrees, got {elevation}")
+    az, el = math.radians(azimuth), math.radians(elevation)
+    forward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    right = np.array([math.sin(az), -math.cos(az), 0.0])  # forward x world-up, normalised
+    up = np.cross(right, forward)
+    tan_y = math.tan(math.radians(fovy) / 2.0) * (1.0 - margin)
+    tan_x = tan_y * aspect
+    # A ball stays inside the plane x = tan * depth when its centre is ``r`` away
+    # from it, i.e. when x + r * sqrt(1 + tan^2) <= tan * depth.
+    reach_x = radii * math.sqrt(1.0 + tan_x**2)
+    reach_y = radii * math.sqrt(1.0 + tan_y**2)
+
+    def image_extent(target: np.ndarray, d: float) -> tuple[np.ndarray, ...]:
+        rel = points - (target - d * forward)
+        depth = rel @ forward
+        x, y = rel @ right, rel @ up
+        return ((x - reach_x) / (depth * tan_x), (x + reach_x) / (depth * tan_x),
+                (y - reach_y) / (depth * tan_y), (y + reach_y) / (depth * tan_y))
+
+    def distance(target: np.ndarray) -> float:
+        # With the camera at target - d * forward a point at offset (x, y, z)
+        # from the target has depth d + z; solve the in-view condition for d.
+        rel = points - target
+        x, y, z = rel @ right, rel @ up, rel @ forward
+        need_x = (np.abs(x) + reach_x) / tan_x - z
+        need_y = (np.abs(y) + reach_y) / tan_y - z
+        return float(max(need_x.max(), need_y.max()))
+
+    # Perspective makes the near side look larger: shift the target until the
+    # image is centred (a few fixed-point steps are plenty).
+    target = (points.min(axis=0) + points.max(axis=0)) / 2.0
+    for _ in range(8):
+        d = distance(target)
+        u_lo, u_hi, v_lo, v_hi = image_extent(target, d)
+        shift = (u_lo.min() + u_hi.max()) * tan_x * right + (v_lo.min() + v_hi.max()) * tan_y * up
+        target = target + shift * d / 2.0
+    d = distance(target)
+    return CameraPose(pos=target - d * forward, xyaxes=np.concatenate([right, up]), fovy=float(fovy))
 
 
 class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
@@ -270,8 +417,17 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         return td
 
     # -------------------------------------------------------------- rendering
+    render_camera: int | str = -1
+    """Camera that :meth:`render` uses by default (name or id; ``-1``: MuJoCo's free camera)."""
+
+    render_size: tuple[int, int] = RENDER_SIZE
+    """Default ``(height, width)`` of :meth:`render`."""
+
     def render(
-        self, height: int = 240, width: int = 320, camera: int | str = -1
+        self,
+        height: int | None = None,
+        width: int | None = None,
+        camera: int | str | mujoco.MjvCamera | None = None,
     ) -> np.ndarray:
         """Render the current state offscreen with MuJoCo's own renderer.
 
@@ -279,13 +435,22 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         GPU) or ``MUJOCO_GL=osmesa`` with Debian's ``libosmesa6``.
 
         Args:
-            height: image height in pixels.
-            width: image width in pixels.
-            camera: camera name or id; ``-1`` is the free camera.
+            height: image height in pixels; ``None``: ``render_size[0]`` (480).
+            width: image width in pixels; ``None``: ``render_size[1]`` (640).
+                Both are capped by the model's offscreen framebuffer
+                (``<visual><global offwidth offheight>``, 640 x 480 unless the
+                scene sets more); MuJoCo raises ``ValueError`` beyond it.
+            camera: camera name or id, or a ``mujoco.MjvCamera``; ``-1`` is
+                MuJoCo's free camera; ``None``: :attr:`render_camera` (the
+                env's ``"overview"`` camera, which frames the scene).
 
         Returns:
             A ``uint8`` array of shape ``[height, width, 3]``.
         """
+        default_height, default_width = self.render_size
+        height = default_height if height is None else int(height)
+        width = default_width if width is None else int(width)
+        camera = self.render_camera if camera is None else camera
         renderer = self._renderer
         if renderer is None or (renderer.height, renderer.width) != (height, width):
             if renderer is not None:
@@ -296,6 +461,13 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         mujoco.mj_kinematics(self.model, self.data)
         renderer.update_scene(self.data, camera=camera)
         return renderer.render().copy()
+
+    def _set_camera_pose(self, name: str, pose: CameraPose) -> None:
+        """Move the world camera ``name`` of the compiled model to ``pose``."""
+        cam = self.model.camera(name)
+        cam.pos[:] = pose.pos
+        cam.quat[:] = pose.quat
+        cam.fovy[:] = pose.fovy
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         if self._renderer is not None:

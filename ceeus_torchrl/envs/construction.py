@@ -31,10 +31,13 @@ import torch
 
 from ceeus_torchrl.envs._mujoco_base import ObjectCentricMujocoEnv
 from ceeus_torchrl.envs.fetch_assets import (
+    OVERVIEW_CAMERA,
     TABLE_HEIGHT,
     apply_mujoco2_semantics,
+    block_area_points,
     construction_scene_xml,
     fetch_assets,
+    overview_camera,
     simple_scene_xml,
 )
 from ceeus_torchrl.tasks import Task, get_task
@@ -88,6 +91,22 @@ def mat2euler(mat: np.ndarray) -> np.ndarray:
     return np.stack([a, b, c], axis=-1)
 
 
+def _in_subtree(model: mujoco.MjModel, body: int, root: int) -> bool:
+    """Whether ``body`` is ``root`` or one of its descendants."""
+    while body > 0 and body != root:
+        body = int(model.body_parentid[body])
+    return body == root
+
+
+def _geom_box_corners(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
+    """World corners ``[8 * G, 3]`` of the geoms' tight local bounding boxes (``geom_aabb``)."""
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    local = model.geom_aabb[geoms, None, :3] + signs * model.geom_aabb[geoms, None, 3:]
+    rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    world = data.geom_xpos[geoms, None] + np.einsum("gij,gkj->gki", rot, local)
+    return world.reshape(-1, 3)
+
+
 class ConstructionEnv(ObjectCentricMujocoEnv):
     """The CEE-US CONSTRUCTION environment (Fetch + blocks) as a TorchRL env.
 
@@ -133,7 +152,12 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         height_offset: z of a block resting on the table (block 0 after the
             setup, about 0.4246).
         stable_count: consecutive steps with all blocks in place (stacking).
-        xml: the generated scene MJCF.
+        xml: the generated scene MJCF (with the overview camera's final pose).
+
+    Rendering: :meth:`render` shows the ``"overview"`` camera by default, 640 x 480.
+    Its pose is fitted once, after the setup, so that the robot's arm (or the
+    simple gripper), the block area and the task's goal markers fill the frame;
+    the original's ``"fixed"`` and ``"top_cam"`` cameras remain.
 
     Examples:
         >>> env = ConstructionEnv(num_blocks=2, task="stack", seed=0)
@@ -148,6 +172,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
     object_dim = 12
     static_dim = 0
     action_dim = 4
+    render_camera = OVERVIEW_CAMERA
 
     def __init__(
         self,
@@ -210,6 +235,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         self.dt = self.model.opt.timestep * self.n_substeps
         self._lookup_ids()
         self._env_setup()
+        self._frame_overview_camera(targets)
         self._make_specs()
 
     # ------------------------------------------------------------------ setup
@@ -271,6 +297,37 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         self.height_offset = float(d.site_xpos[self._object_sites[0], 2])
         self._initial_state = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
         mujoco.mj_getState(m, d, self._initial_state, _STATE_SPEC)
+
+    def _frame_overview_camera(self, targets: str) -> None:
+        """Fit the overview camera to the set-up scene; keep :attr:`xml` in step."""
+        m, d = self.model, self.data
+        # The robot above the table: Fetch's arm from the shoulder pan link down
+        # (the torso and head would shrink the blocks), or the simple gripper.
+        root = m.body(
+            "robot0:shoulder_pan_link" if self.backend == "fetch" else "robot0:gripper_link"
+        ).id
+        bodies = [b for b in range(m.nbody) if _in_subtree(m, b, root)]
+        geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_rgba[:, 3] > 0))
+        area = block_area_points(self.initial_gripper_pos[:2])
+        if self.backend == "simple":  # no arm: keep the space up to Fetch's shoulder in view
+            area = np.vstack([area, area * (1, 1, 0) + (0, 0, SHOULDER_POS[2])])
+        points = [_geom_box_corners(m, d, geoms), area]
+        radii = [np.zeros(len(points[0])), np.zeros(len(area))]
+        if len(self._target_sites):  # the goal markers are drawn: keep where they go in view
+            rng = np.random.default_rng(0)  # a throwaway generator: env._rng is untouched
+            goals = np.concatenate([self.task_def.sample_goal(self, rng) for _ in range(16)])
+            # A marker's bounding radius: a sphere's size is its radius, a pad's its half sides.
+            radius = np.linalg.norm(m.site_size[self._target_sites], axis=1).max()
+            points.append(goals)
+            radii.append(np.full(len(goals), radius))
+        pose = overview_camera(np.concatenate(points), np.concatenate(radii))
+        self._set_camera_pose(OVERVIEW_CAMERA, pose)
+        if self.backend == "fetch":
+            self.xml = construction_scene_xml(
+                self.num_objects, targets=targets, assets=fetch_assets(), overview=pose
+            )
+        else:
+            self.xml = simple_scene_xml(self.num_objects, targets=targets, overview=pose)
 
     @property
     def goal(self) -> np.ndarray | None:

@@ -12,6 +12,10 @@ table as an infinite plane at z = 0.4 and ``N`` free 5 cm blocks.
 :func:`apply_mujoco2_semantics` applies the MuJoCo 2.0 -> 4.x porting fixes to a
 compiled model. :func:`simple_scene_xml` writes the same scene with a
 dependency-free mocap gripper instead of the robot (``backend="simple"``).
+
+Both scenes have the original's ``"fixed"`` and ``"top_cam"`` cameras and an
+``"overview"`` camera (:func:`overview_camera`) that frames the blocks and the
+robot; ``ConstructionEnv`` fits it to the set-up scene and renders with it.
 """
 
 from __future__ import annotations
@@ -24,13 +28,19 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from ceeus_torchrl.envs._mujoco_base import CameraPose, framing_camera
+from ceeus_torchrl.tasks.blocks import TARGET_RANGE
+
 __all__ = [
     "BASE_BODIES_WITHOUT_CONTACT",
+    "OVERVIEW_CAMERA",
     "FetchAssets",
     "apply_mujoco2_semantics",
+    "block_area_points",
     "block_colors",
     "construction_scene_xml",
     "fetch_assets",
+    "overview_camera",
     "simple_scene_xml",
 ]
 
@@ -185,9 +195,18 @@ def _sites_and_blocks(num_blocks: int, targets: str) -> tuple[list[str], list[st
 
 _COMMON_WORLD = """<camera name="fixed" pos="2.25 0.749 0.532" xyaxes="0 1 0 -0.15 0 1" fovy="45"/>
     <camera name="top_cam" pos="1.3 0.75 2.2" xyaxes="0 1 0 -1 0 0" fovy="30"/>
+    {overview}
     {sites}
     {blocks}
     <light directional="true" ambient="0.2 0.2 0.2" diffuse="0.8 0.8 0.8" specular="0.3 0.3 0.3" castshadow="false" pos="0 0 4" dir="0 0 -1" name="light0"/>"""
+
+def _world_xml(sites: list[str], blocks: list[str], overview: CameraPose | None) -> str:
+    overview = overview_camera() if overview is None else overview
+    nl = "\n    "
+    return _COMMON_WORLD.format(
+        overview=overview.mjcf(OVERVIEW_CAMERA), sites=nl.join(sites), blocks=nl.join(blocks)
+    )
+
 
 _FINGER_ACTUATORS = """<actuator>
     <position ctrllimited="true" ctrlrange="0 0.2" joint="robot0:l_gripper_finger_joint" kp="30000" name="robot0:l_gripper_finger_joint" user="1"/>
@@ -195,11 +214,71 @@ _FINGER_ACTUATORS = """<actuator>
   </actuator>"""
 
 
+OVERVIEW_CAMERA = "overview"
+"""The camera that frames the robot and the blocks (``ConstructionEnv.render``'s default)."""
+
+OVERVIEW_AZIMUTH = 135.0
+"""Heading of the overview camera's view (deg, ``MjvCamera`` convention): from in front
+of the robot and to its right (+x, -y), halfway between the front and the side view,
+so the arm spreads across the frame and hides few blocks behind the gripper."""
+
+OVERVIEW_ELEVATION = -30.0
+"""Pitch of the overview camera (deg): enough to see the gaps between the blocks; a
+steeper view lets the arm hide more of them, a flatter one the blocks each other."""
+
+
+def block_area_points(center_xy: tuple[float, float] | np.ndarray | None = None) -> np.ndarray:
+    """Corners of the box that the blocks start in and the goals are drawn in.
+
+    Blocks are placed (and most goals drawn) within ``TARGET_RANGE`` of the
+    gripper's reset position in x and y; the box adds a block's half size and
+    spans one block height above the table.
+
+    Args:
+        center_xy: the gripper's reset x-y; ``None``: :data:`SIMPLE_GRIPPER_START`
+            (the Fetch reset pose's to within millimetres).
+
+    Returns:
+        ``[8, 3]`` world points.
+
+    Examples:
+        >>> block_area_points().shape
+        (8, 3)
+    """
+    cx, cy = SIMPLE_GRIPPER_START[:2] if center_xy is None else center_xy
+    r = TARGET_RANGE + BLOCK_HALF_SIZE
+    top = TABLE_HEIGHT + 2.0 * BLOCK_HALF_SIZE
+    return np.array(
+        [[cx + sx * r, cy + sy * r, z] for sx in (-1, 1) for sy in (-1, 1) for z in (TABLE_HEIGHT, top)]
+    )
+
+
+def overview_camera(points: np.ndarray | None = None, radii: np.ndarray | float = 0.0) -> CameraPose:
+    """The overview camera's pose: the CONSTRUCTION view that keeps ``points`` in a 4:3 frame.
+
+    Args:
+        points: ``[K, 3]`` world points to keep in view; ``None``: the block
+            area (:func:`block_area_points`) and the gripper's start position.
+            ``ConstructionEnv`` passes the robot's links and the task's goals
+            too, measured on the set-up scene.
+        radii: radius of the ball around each point to keep in view.
+
+    Returns:
+        The pose (see :func:`~ceeus_torchrl.envs._mujoco_base.framing_camera`).
+    """
+    if points is None:
+        points = np.vstack([block_area_points(), SIMPLE_GRIPPER_START])
+    return framing_camera(
+        points, radii, azimuth=OVERVIEW_AZIMUTH, elevation=OVERVIEW_ELEVATION
+    )
+
+
 def construction_scene_xml(
     num_blocks: int,
     *,
     targets: str = "sphere",
     assets: FetchAssets | None = None,
+    overview: CameraPose | None = None,
 ) -> str:
     """Generate the CONSTRUCTION scene (CEE-US ``xml_gen.py`` layout) as MJCF.
 
@@ -209,6 +288,8 @@ def construction_scene_xml(
             of radius 0.02, the stacking / pick-and-place scenes), ``"pad"``
             (flat 0.2 x 0.2 squares, throwing) or ``"none"`` (flipping).
         assets: the Fetch asset paths; located with :func:`fetch_assets` if omitted.
+        overview: pose of the :data:`OVERVIEW_CAMERA` camera; ``None``:
+            :func:`overview_camera` of the block area.
 
     Returns:
         The MJCF string; compile it with ``mujoco.MjModel.from_xml_string``.
@@ -218,8 +299,7 @@ def construction_scene_xml(
     """
     sites, blocks = _sites_and_blocks(num_blocks, targets)
     assets = fetch_assets() if assets is None else assets
-    nl = "\n    "
-    world = _COMMON_WORLD.format(sites=nl.join(sites), blocks=nl.join(blocks))
+    world = _world_xml(sites, blocks, overview)
     return f"""<mujoco model="ceeus_construction">
   <compiler angle="radian" meshdir="{assets.meshdir}" texturedir="{assets.texturedir}"/>
   <option timestep="0.002">
@@ -246,7 +326,9 @@ SIMPLE_GRIPPER_START = (1.3419, 0.7491, 0.5548)
 robot-base contacts removed (2.3 mm from the default Fetch setup, which keeps them)."""
 
 
-def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
+def simple_scene_xml(
+    num_blocks: int, *, targets: str = "sphere", overview: CameraPose | None = None
+) -> str:
     """The CONSTRUCTION scene with the dependency-free "simple" gripper (docs/deviations.md D26).
 
     A mocap body welded (Fetch's solref / solimp, identity relative pose) to a
@@ -258,13 +340,14 @@ def simple_scene_xml(num_blocks: int, *, targets: str = "sphere") -> str:
     Args:
         num_blocks: number of 5 cm blocks.
         targets: goal markers, as in :func:`construction_scene_xml`.
+        overview: pose of the :data:`OVERVIEW_CAMERA` camera, as in
+            :func:`construction_scene_xml`.
 
     Returns:
         The MJCF string (needs no asset files).
     """
     sites, blocks = _sites_and_blocks(num_blocks, targets)
-    nl = "\n    "
-    world = _COMMON_WORLD.format(sites=nl.join(sites), blocks=nl.join(blocks))
+    world = _world_xml(sites, blocks, overview)
     start = _fmt(SIMPLE_GRIPPER_START)
     down = "0.70710678 0 0.70710678 0"
     return f"""<mujoco model="ceeus_construction_simple">

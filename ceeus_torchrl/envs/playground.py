@@ -27,7 +27,11 @@ import mujoco
 import numpy as np
 import torch
 
-from ceeus_torchrl.envs._mujoco_base import ObjectCentricMujocoEnv
+from ceeus_torchrl.envs._mujoco_base import (
+    CameraPose,
+    ObjectCentricMujocoEnv,
+    framing_camera,
+)
 from ceeus_torchrl.tasks import Task, get_task
 
 
@@ -105,6 +109,39 @@ OBJECT_RADIUS_RANGE = (0.3, 1.4)
 MIN_SPACING_RANGE = (0.4, 0.6)
 
 
+OVERVIEW_CAMERA = "overview"
+"""The camera that frames the whole arena (``PlaygroundEnv.render``'s default)."""
+
+OVERVIEW_AZIMUTH = 90.0
+"""Heading of the overview camera's view (deg, ``MjvCamera`` convention): towards +y."""
+
+OVERVIEW_ELEVATION = -60.0
+"""Pitch of the overview camera (deg): steep, so no object hides another, yet oblique
+enough to tell the cubes, cylinders and pyramids apart by shape."""
+
+
+def arena_camera(arena_size: float = ARENA_SIZE) -> CameraPose:
+    """Pose of the overview camera: the whole arena, walls included, in a 4:3 frame.
+
+    Args:
+        arena_size: half-size of the floor, as in :func:`playground_xml`.
+
+    Returns:
+        The pose (see :func:`~ceeus_torchrl.envs._mujoco_base.framing_camera`).
+
+    Examples:
+        >>> pose = arena_camera()
+        >>> bool(pose.pos[2] > 0)  # above the floor
+        True
+    """
+    outer = float(arena_size) + WALL_HALF_THICKNESS
+    wall_top = 0.2  # the wall boxes of playground_xml: centre z 0.1, half-height 0.1
+    corners = np.array(
+        [[x, y, z] for x in (-outer, outer) for y in (-outer, outer) for z in (0.0, wall_top)]
+    )
+    return framing_camera(corners, azimuth=OVERVIEW_AZIMUTH, elevation=OVERVIEW_ELEVATION)
+
+
 def canonical_object_order(objects: Sequence[str]) -> tuple[str, ...]:
     """Sort object type names into the creation order cube, cube_light, cylinder, pyramid."""
     return tuple(sorted(objects, key=VALID_OBJECT_TYPES.index))
@@ -172,6 +209,7 @@ def playground_xml(objects: Sequence[str], arena_size: float = ARENA_SIZE) -> st
     <light directional="true" pos="0 0 1.3" dir="0 0 -1" diffuse="0.6 0.6 0.6" specular="0.1 0.1 0.1"/>
     <camera name="top" pos="0 0 6.1" quat="1 0 0 0" fovy="45"/>
     <camera name="oblique" pos="0 -5.5 5.5" quat="0.9396 0.342 0 0" fovy="45"/>
+    {arena_camera(s).mjcf(OVERVIEW_CAMERA)}
     <geom name="floor" type="plane" material="floor" size="{s} {s} 0.1"/>
     <body name="agent" pos="0 0 0.11">
       <geom name="agent" type="sphere" size="0.1"/>
@@ -226,6 +264,10 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         sort_objects: sort ``objects`` into the canonical type order.
         device: device of the returned tensors.
 
+    Rendering: :meth:`render` shows the ``"overview"`` camera by default
+    (:func:`arena_camera`: the whole arena, 640 x 480); the ``"top"`` and
+    ``"oblique"`` cameras remain.
+
     Examples:
         >>> import torch
         >>> from ceeus_torchrl.envs import PlaygroundEnv
@@ -241,6 +283,7 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
     object_dim = 6
     static_dim = 3
     action_dim = 2
+    render_camera = OVERVIEW_CAMERA
 
     def __init__(
         self,
@@ -388,9 +431,11 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
 __all__ = [
     "DEFAULT_OBJECTS",
     "OBJECT_TYPES",
+    "OVERVIEW_CAMERA",
     "PlaygroundEnv",
     "PlaygroundObjectType",
     "VALID_OBJECT_TYPES",
+    "arena_camera",
     "canonical_object_order",
     "playground_xml",
 ]

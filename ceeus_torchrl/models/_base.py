@@ -13,8 +13,10 @@ from types import MappingProxyType
 from typing import Any, ClassVar, TypeVar
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import ReplayBuffer
 
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models.normalizer import RunningNormalizer
@@ -115,8 +117,16 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
         self.config: dict[str, Any] = {}
 
     # ----------------------------------------------------------- normalisers
+    # The training API: update_normalizers, then predict_normalized_deltas vs
+    # normalized_targets (ceeus_torchrl.models.member_losses puts them together).
     def normalizers(self) -> dict[str, RunningNormalizer]:
-        """The normalisers by name (``static`` only when ``static_dim > 0``)."""
+        """The normalisers by name (``static`` only when ``static_dim > 0``).
+
+        Examples:
+            >>> from ceeus_torchrl.models import GNNEnsembleNet
+            >>> sorted(GNNEnsembleNet(4, 6, 2, hidden=8).normalizers())
+            ['action', 'agent', 'agent_delta', 'objects', 'objects_delta']
+        """
         out = {
             "agent": self.agent_norm,
             "objects": self.object_norm,
@@ -138,7 +148,30 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
         next_agent: torch.Tensor,
         next_objects: torch.Tensor,
     ) -> None:
-        """Merge a chunk of real transitions (any leading dims) into all normalisers."""
+        """Merge a chunk of real transitions (any leading dims) into all normalisers.
+
+        Exact running statistics (:class:`RunningNormalizer`): merging the data
+        in chunks gives the statistics of all of it at once. The object
+        normalisers pool over objects. The TensorDict-level entry point is
+        :meth:`EnsembleWorldModel.update_normalizers`.
+
+        Args:
+            agent: ``[..., d_agent]``.
+            objects: ``[..., N, d_obj]``.
+            static: ``[..., N, d_static]``; ``None`` without static features.
+            action: ``[..., d_action]``.
+            next_agent: the successor agent state, shaped as ``agent``.
+            next_objects: the successor object state, shaped as ``objects``.
+
+        Examples:
+            >>> import torch
+            >>> from ceeus_torchrl.models import GNNEnsembleNet
+            >>> net = GNNEnsembleNet(agent_dim=2, object_dim=3, action_dim=2, hidden=8)
+            >>> g, x = torch.randn(100, 2), torch.randn(100, 4, 3)
+            >>> net.update_normalizers(g, x, None, torch.rand(100, 2), g + 1, x)
+            >>> net.agent_delta_norm.loc, int(net.object_norm.count)
+            (tensor([1., 1.]), 400)
+        """
         self.agent_norm.update(agent)
         self.object_norm.update(objects)
         if self.static_norm is not None:
@@ -150,7 +183,7 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
         self.object_delta_norm.update(next_objects - objects)
 
     def reset_normalizers(self) -> None:
-        """Forget all normaliser statistics."""
+        """Forget all normaliser statistics (before recomputing them on a whole buffer)."""
         for norm in self.normalizers().values():
             norm.reset()
 
@@ -161,7 +194,27 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
         next_agent: torch.Tensor,
         next_objects: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Normalised delta targets of real transitions."""
+        """Normalised delta targets of real transitions (any leading dims).
+
+        Args:
+            agent: ``[..., d_agent]``.
+            objects: ``[..., N, d_obj]``.
+            next_agent: the successor agent state, shaped as ``agent``.
+            next_objects: the successor object state, shaped as ``objects``.
+
+        Returns:
+            ``(next_agent - agent, next_objects - objects)``, each normalised by
+            its delta normaliser.
+
+        Examples:
+            >>> import torch
+            >>> from ceeus_torchrl.models import GNNEnsembleNet
+            >>> net = GNNEnsembleNet(agent_dim=2, object_dim=3, action_dim=2, hidden=8)
+            >>> tg, tx = net.normalized_targets(torch.zeros(5, 2), torch.zeros(5, 4, 3),
+            ...                                 torch.ones(5, 2), torch.ones(5, 4, 3))
+            >>> tg[0], tx.shape
+            (tensor([1., 1.]), torch.Size([5, 4, 3]))
+        """
         return (
             self.agent_delta_norm.normalize(next_agent - agent),
             self.object_delta_norm.normalize(next_objects - objects),
@@ -197,7 +250,28 @@ class EnsembleDynamicsNet(nn.Module, abc.ABC):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw member-first inputs ``[E, M, ...]`` -> normalised delta predictions.
 
-        This is the training entry point (targets from :meth:`normalized_targets`).
+        This is the training entry point (targets from :meth:`normalized_targets`;
+        the loss is :func:`~ceeus_torchrl.models.member_losses`). Unlike
+        :meth:`forward` every input is member-first, the action included.
+
+        Args:
+            agent: ``[E, M, d_agent]``.
+            objects: ``[E, M, N, d_obj]``.
+            static: ``[E, M, N, d_static]``; ``None`` without static features.
+            action: ``[E, M, d_action]``.
+
+        Returns:
+            The normalised agent and object deltas ``[E, M, d_agent]``,
+            ``[E, M, N, d_obj]``.
+
+        Examples:
+            >>> import torch
+            >>> from ceeus_torchrl.models import GNNEnsembleNet
+            >>> net = GNNEnsembleNet(agent_dim=2, object_dim=3, action_dim=2, hidden=8)
+            >>> dg, dx = net.predict_normalized_deltas(
+            ...     torch.zeros(5, 7, 2), torch.zeros(5, 7, 4, 3), None, torch.zeros(5, 7, 2))
+            >>> dg.shape, dx.shape
+            (torch.Size([5, 7, 2]), torch.Size([5, 7, 4, 3]))
         """
         self._check_num_objects(objects.shape[-2])
         g = self.agent_norm.normalize(agent)
@@ -310,6 +384,11 @@ class EnsembleWorldModel(TensorDictModule):
     agent and object states over ``("agent", "observation")`` and
     ``("objects", "observation")``.
 
+    Training: :meth:`update_normalizers` with the real transitions, then
+    :class:`~ceeus_torchrl.models.EnsembleDeltaLoss` on member-first batches
+    (:func:`~ceeus_torchrl.models.ensemble_batch`) in any TorchRL loop, or
+    :class:`~ceeus_torchrl.models.EnsembleTrainer`, which does both.
+
     Examples:
         >>> import inspect
         >>> from ceeus_torchrl.models import GNNEnsemble
@@ -362,6 +441,62 @@ class EnsembleWorldModel(TensorDictModule):
     def ensemble_size(self) -> int:
         """Number of members ``E``."""
         return self.module.ensemble_size
+
+    def update_normalizers(self, data: TensorDictBase | ReplayBuffer) -> None:
+        """Merge real transitions into the normalisers (exact running statistics).
+
+        Call it with the training data before training, and with every new
+        chunk as the data grows (each transition once: merging is exact, so
+        chunks add up to the statistics of all data). To recompute the
+        statistics on a whole buffer, :meth:`reset_normalizers` first.
+        :class:`~ceeus_torchrl.models.EnsembleTrainer` does this itself.
+
+        Args:
+            data: transitions in the collector layout (any batch dims, e.g. a
+                rollout or a sampled batch), or a replay buffer (all of it):
+                ``("agent", "observation")``, ``("objects", "observation")``,
+                ``("objects", "static")`` when the model has static features,
+                ``"action"`` and ``("next", ...)`` of both observations.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from ceeus_torchrl.models import GNNEnsemble
+            >>> model = GNNEnsemble(agent_dim=2, object_dim=3, action_dim=2, hidden=8)
+            >>> data = TensorDict({
+            ...     ("agent", "observation"): torch.zeros(10, 2),
+            ...     ("objects", "observation"): torch.randn(10, 4, 3),
+            ...     "action": torch.rand(10, 2),
+            ...     ("next", "agent", "observation"): torch.ones(10, 2),
+            ...     ("next", "objects", "observation"): torch.randn(10, 4, 3),
+            ... }, [10])
+            >>> model.update_normalizers(data)
+            >>> model.normalizers()["agent_delta"].loc
+            tensor([1., 1.])
+        """
+        # Imported here: training.py imports this module.
+        from ceeus_torchrl.models.training import read_transitions
+
+        if isinstance(data, torch.Tensor):
+            raise TypeError(
+                "update_normalizers takes a TensorDict or a replay buffer of transitions; "
+                "the tensor-level method is model.module.update_normalizers(...)"
+            )
+        net = self.module
+        t = read_transitions(
+            data, static=net.static_dim > 0, device=next(net.parameters()).device
+        )
+        net.update_normalizers(
+            t.agent, t.objects, t.static, t.action, t.next_agent, t.next_objects
+        )
+
+    def reset_normalizers(self) -> None:
+        """Forget all normaliser statistics (:meth:`EnsembleDynamicsNet.reset_normalizers`)."""
+        self.module.reset_normalizers()
+
+    def normalizers(self) -> dict[str, RunningNormalizer]:
+        """The normalisers by name (:meth:`EnsembleDynamicsNet.normalizers`)."""
+        return self.module.normalizers()
 
     @property
     def config(self) -> dict[str, Any]:

@@ -20,14 +20,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
 from ceeus_torchrl.compile import CompiledOrEager, compile_or_none
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
-from ceeus_torchrl.models._base import EnsembleDynamicsNet
+from ceeus_torchrl.models.loss import (
+    EnsembleDeltaLoss,
+    _member_permutations,
+    _net,
+    member_losses,
+)
 from ceeus_torchrl.models.presets import (
     NORMALIZER_MODES,
     training_preset,
@@ -39,6 +43,7 @@ __all__ = [
     "Transitions",
     "read_transitions",
 ]
+
 
 @dataclass
 class Transitions:
@@ -76,6 +81,28 @@ class Transitions:
             self.next_agent[idx],
             self.next_objects[idx],
         )
+
+    def to_tensordict(self) -> TensorDict:
+        """The transitions in the collector layout, batch size = the leading dims of ``agent``.
+
+        Examples:
+            >>> import torch
+            >>> t = Transitions(torch.zeros(5, 8, 2), torch.zeros(5, 8, 3, 4), None,
+            ...                 torch.zeros(5, 8, 2), torch.zeros(5, 8, 2), torch.zeros(5, 8, 3, 4))
+            >>> td = t.to_tensordict()
+            >>> td.batch_size, td["next", "objects", "observation"].shape
+            (torch.Size([5, 8]), torch.Size([5, 8, 3, 4]))
+        """
+        entries = {
+            AGENT_OBS: self.agent,
+            OBJECTS_OBS: self.objects,
+            ACTION: self.action,
+            ("next", *AGENT_OBS): self.next_agent,
+            ("next", *OBJECTS_OBS): self.next_objects,
+        }
+        if self.static is not None:
+            entries[OBJECTS_STATIC] = self.static
+        return TensorDict(entries, batch_size=self.agent.shape[:-1])
 
 
 def _get(td: TensorDictBase, key, what: str) -> torch.Tensor:
@@ -155,62 +182,6 @@ class TrainResult:
     num_steps: int
 
 
-def member_losses(
-    net: EnsembleDynamicsNet,
-    agent: torch.Tensor,
-    objects: torch.Tensor,
-    static: torch.Tensor | None,
-    action: torch.Tensor,
-    next_agent: torch.Tensor,
-    next_objects: torch.Tensor,
-    weight: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Per-member normalised MSE ``[E]`` of a member-first batch ``[E, b, ...]``.
-
-    The squared error is averaged over all output dims (agent dims and every
-    object's dynamic dims, equally weighted) and over the batch: a plain mean,
-    or the weighted sum ``sum_b weight[e, b] * error[e, b]`` when ``weight``
-    ``[E, b]`` is given (the compiled training step pads a short last batch
-    with zero-weight rows, so that every step has the same shapes).
-
-    Args:
-        net: the ensemble's tensor-level net.
-        agent, objects, static, action, next_agent, next_objects: the batch
-            (``static`` ``None`` for models without static features).
-        weight: optional per-row weights.
-
-    Returns:
-        The loss of each member.
-
-    Examples:
-        >>> import torch
-        >>> from ceeus_torchrl.models import GNNEnsemble
-        >>> net = GNNEnsemble(agent_dim=2, object_dim=3, action_dim=2, hidden=8).module
-        >>> g, x, a = torch.randn(5, 4, 2), torch.randn(5, 4, 3, 3), torch.rand(5, 4, 2)
-        >>> mean = member_losses(net, g, x, None, a, g, x)
-        >>> padded = member_losses(net, g, x, None, a, g, x, torch.tensor([0.5, 0.5, 0.0, 0.0]))
-        >>> mean.shape, bool(torch.allclose(padded, member_losses(net, g[:, :2], x[:, :2], None,
-        ...                                                         a[:, :2], g[:, :2], x[:, :2])))
-        (torch.Size([5]), True)
-    """
-    pg, px = net.predict_normalized_deltas(agent, objects, static, action)
-    tg, tx = net.normalized_targets(agent, objects, next_agent, next_objects)
-    dims = tg.shape[-1] + tx.shape[-2] * tx.shape[-1]
-    se = (pg - tg).square().sum(-1) + (px - tx).square().flatten(-2).sum(-1)
-    if weight is None:
-        return se.mean(dim=-1) / dims
-    return (se * weight).sum(dim=-1) / dims
-
-
-def _net(model: nn.Module) -> EnsembleDynamicsNet:
-    net = model.module if isinstance(model, TensorDictModuleBase) else model
-    if not isinstance(net, EnsembleDynamicsNet):
-        raise TypeError(
-            f"expected a GNNEnsemble/MLPEnsemble (or their .module), got {type(model).__name__}"
-        )
-    return net
-
-
 class EnsembleTrainer:
     """Trains an ensemble transition model on all real data, as CEE-US does.
 
@@ -218,11 +189,19 @@ class EnsembleTrainer:
     before (``normalizer_mode="running"``) or recomputes them on the whole
     buffer (``"full_buffer"``), then runs ``epochs`` epochs over ALL
     transitions, every member with its own random permutation, in batches of
-    ``[E, batch_size]`` (the last batch may be short). The loss is the MSE in
-    normalised space, averaged over the batch and all output dims (agent dims
-    and every object's dynamic dims, equally weighted) per member, summed
-    over members. The Adam optimiser (eps 1e-4, coupled L2 weight decay) and
-    its state persist across calls; the buffer may grow between calls.
+    ``[E, batch_size]`` (the last batch may be short). The loss is
+    :attr:`loss_module`, an :class:`~ceeus_torchrl.models.EnsembleDeltaLoss`:
+    the MSE in normalised space, averaged over the batch and all output dims
+    (agent dims and every object's dynamic dims, equally weighted) per
+    member, summed over members. The Adam optimiser (eps 1e-4, coupled L2
+    weight decay) and its state persist across calls; the buffer may grow
+    between calls.
+
+    To train with your own loop instead (any sampler, single steps), use
+    :class:`~ceeus_torchrl.models.EnsembleDeltaLoss` on member-first batches
+    (:func:`~ceeus_torchrl.models.ensemble_batch`) and
+    :meth:`EnsembleWorldModel.update_normalizers
+    <ceeus_torchrl.models.EnsembleWorldModel.update_normalizers>`.
 
     Args:
         model: a :class:`~ceeus_torchrl.models.GNNEnsemble` or
@@ -289,6 +268,9 @@ class EnsembleTrainer:
             )
         self.model = model
         self.net = _net(model)
+        self.loss_module = EnsembleDeltaLoss(model)
+        """The loss of every step (its formula, :func:`~ceeus_torchrl.models.member_losses`,
+        is what the compiled step compiles)."""
         self.batch_size = int(batch_size)
         self.epochs = int(epochs)
         self.normalizer_mode = normalizer_mode
@@ -361,22 +343,53 @@ class EnsembleTrainer:
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
 
+    def steps_per_fit(self, num_transitions: int, *, epochs: int | None = None) -> int:
+        """Gradient steps of one :meth:`fit` over ``num_transitions`` transitions.
+
+        Args:
+            num_transitions: transitions in the buffer at the :meth:`fit` call.
+            epochs: the ``epochs`` override of that call (default: the trainer's).
+
+        Returns:
+            ``epochs * ceil(num_transitions / batch_size)``.
+
+        Examples:
+            >>> from ceeus_torchrl.models import GNNEnsemble
+            >>> trainer = EnsembleTrainer(GNNEnsemble(2, 3, 2, hidden=8), batch_size=125, epochs=25)
+            >>> trainer.steps_per_fit(1000), trainer.steps_per_fit(1001), trainer.steps_per_fit(0)
+            (200, 225, 0)
+        """
+        n = int(num_transitions)
+        epochs = self.epochs if epochs is None else int(epochs)
+        if n < 0 or epochs < 0:
+            raise ValueError(
+                f"num_transitions and epochs must be >= 0, got {num_transitions}, {epochs}"
+            )
+        return epochs * -(-n // self.batch_size)
+
     # --------------------------------------------------------------- losses
-    def _member_losses(
+    def _step_losses(
         self, batch: Transitions, weight: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Per-member loss ``[E]`` of a member-first batch (:func:`member_losses`)."""
-        fn = self._step if self._step is not None and weight is not None else member_losses
-        return fn(
-            self.net,
-            batch.agent,
-            batch.objects,
-            batch.static,
-            batch.action,
-            batch.next_agent,
-            batch.next_objects,
-            weight,
-        )
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loss to backpropagate, detached per-member losses [E])`` of a member-first batch.
+
+        Eager through :attr:`loss_module`; a compiled step (``weight`` given)
+        runs the compiled :func:`member_losses`, the loss module's formula.
+        """
+        if self._step is not None and weight is not None:
+            losses = self._step(
+                self.net,
+                batch.agent,
+                batch.objects,
+                batch.static,
+                batch.action,
+                batch.next_agent,
+                batch.next_objects,
+                weight,
+            )
+            return losses.sum(), losses.detach()
+        out = self.loss_module(batch.to_tensordict())
+        return out["loss_world_model"], out["member_loss"]
 
     def _epoch_batches(
         self, n: int
@@ -389,7 +402,7 @@ class EnsembleTrainer:
         every row of a batch weighted ``1 / rows`` (the mean of the eager path).
         """
         e, bs, device = self.net.ensemble_size, self.batch_size, self.device
-        perms = torch.rand(e, n, generator=self.generator).argsort(dim=1).to(device)
+        perms = _member_permutations(e, n, self.generator).to(device)
         if self._step is None:
             for start in range(0, n, bs):
                 yield perms[:, start : start + bs], None
@@ -422,7 +435,7 @@ class EnsembleTrainer:
         for start in range(0, n, chunk):
             part = trans.slice(start, start + chunk)
             idx = torch.arange(len(part), device=self.device).expand(e, -1)
-            total += self._member_losses(part.index(idx)).double() * len(part)
+            total += self._step_losses(part.index(idx))[1].double() * len(part)
         return (total / n).float()
 
     # -------------------------------------------------------------- training
@@ -510,11 +523,11 @@ class EnsembleTrainer:
         for epoch in range(epochs):
             count = 0
             for idx, weight in self._epoch_batches(n):
-                losses = self._member_losses(trans.index(idx), weight)
+                loss, losses = self._step_losses(trans.index(idx), weight)
                 self.optimizer.zero_grad(set_to_none=True)
-                losses.sum().backward()
+                loss.backward()
                 self.optimizer.step()
-                epoch_means[epoch] += losses.detach()
+                epoch_means[epoch] += losses
                 count += 1
                 steps += 1
             epoch_means[epoch] /= max(count, 1)

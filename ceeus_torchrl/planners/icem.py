@@ -25,7 +25,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from ceeus_torchrl.compile import compile_or_none
+from ceeus_torchrl.compile import compile_or_none, warn_compile_fallback
 from ceeus_torchrl.keys import REWARD_PER_MEMBER
 from ceeus_torchrl.planners.colored_noise import colored_noise_actions
 from ceeus_torchrl.planners.config import ICEMConfig
@@ -61,7 +61,13 @@ class ICEMPlanner(MPCPlannerBase):
     episode, separately for every env of a leading batch, and is reset (i)
     where the input carries ``"is_init"`` (TorchRL's ``InitTracker``),
     ``"_reset"``, ``"reset"`` or a root ``"done"`` set to True, (ii) by
-    :meth:`reset`, and (iii) whenever the batch shape changes.
+    :meth:`reset_plan`, and (iii) whenever the batch shape changes.
+
+    :meth:`reset` is the env's, as in TorchRL's planners: ``MPCPlannerBase``
+    is a ``TensorDictModule`` wrapping the env, whose attribute fallback
+    makes ``CEMPlanner(env).reset(td)`` return ``env.reset(td)``. So a
+    generic helper may call ``policy.reset()`` on either; the planning state
+    is forgotten by :meth:`reset_plan` (or ``"is_init"`` in the input).
 
     Costs are the negative rewards reduced over the horizon (``sum``, or the
     best single step). Where the reward module returns per-member rewards
@@ -86,8 +92,11 @@ class ICEMPlanner(MPCPlannerBase):
             :func:`~ceeus_torchrl.compile.default_compile_kwargs`: static
             shapes, and CUDA graphs on CUDA). ``None`` compiles on CUDA
             only; on CPU the first call compiles for 20-30 s and later calls
-            run about twice as fast (``benchmarks/bench_planner.py``). If
-            compiling fails the planner warns once and plans eagerly.
+            run about twice as fast (``benchmarks/bench_planner.py``). Where
+            compiling cannot apply (an env without the fast path,
+            ``torch.compile`` unavailable or failing), the planner warns once
+            (:class:`~ceeus_torchrl.compile.CompileFallbackWarning`, a
+            ``UserWarning``) and plans eagerly.
         matmul_dtype: ``"float32"`` (the paper's precision) or ``"bfloat16"``:
             the world model's hidden GEMMs in bfloat16 while planning, through
             ``env.prepared(matmul_dtype=...)`` (not the paper's; docs/deviations.md D32).
@@ -120,9 +129,24 @@ class ICEMPlanner(MPCPlannerBase):
         ...         self.reward_spec = Unbounded((1,))
         ...     def _reset(self, td):
         ...         return td.select("pos").clone()
-        >>> planner = ICEMPlanner(PointEnv(), ICEMConfig(planning_horizon=10, num_samples=32), seed=0)
+        >>> env = PointEnv()
+        >>> planner = ICEMPlanner(env, ICEMConfig(planning_horizon=10, num_samples=32), seed=0)
         >>> planner(TensorDict(pos=torch.zeros(2)))["action"].shape
         torch.Size([2])
+
+        ``reset`` is the env's, as for TorchRL's planners; ``reset_plan``
+        forgets the warm start:
+
+        >>> from torchrl.modules import CEMPlanner
+        >>> cem = CEMPlanner(env, planning_horizon=2, optim_steps=1, num_candidates=8, top_k=2)
+        >>> start = TensorDict(pos=torch.ones(2))
+        >>> bool((planner.reset(start) == cem.reset(start)).all())
+        True
+        >>> planner.planning_state()["mean"] is None
+        False
+        >>> planner.reset_plan()
+        >>> planner.planning_state()["mean"] is None
+        True
     """
 
     def __init__(
@@ -174,10 +198,15 @@ class ICEMPlanner(MPCPlannerBase):
         if compile is None:
             compile = self._device.type == "cuda" and self.fast_path
         elif compile and not self.fast_path:
-            raise ValueError(
-                "ICEMPlanner: compile needs an env that implements ImaginationEnv itself "
-                f"(e.g. ObjectCentricModelEnv), not {type(env).__name__}"
+            # Asked for, not possible: say so once, here, rather than ignore it.
+            warn_compile_fallback(
+                "ICEMPlanner",
+                f"{type(env).__name__} does not implement ImaginationEnv (e.g. "
+                "ObjectCentricModelEnv), so candidates are rolled out with "
+                "env.rollout, which has no step to compile",
+                stacklevel=2,
             )
+            compile = False
         self._step: Callable | None = None
         if compile:  # only an ImaginationEnv (checked above) has an imagine_step
             self._step = compile_or_none(
@@ -210,7 +239,7 @@ class ICEMPlanner(MPCPlannerBase):
         ``[Bf, n, H, A]`` and ``"costs"`` ``[Bf, n]`` of the last iteration's
         pool, ``"elite_mean"`` ``[Bf, H, A]`` and ``"best_costs"``
         ``[iterations, Bf]``, the lowest cost of every iteration."""
-        self.reset()
+        self.reset_plan()
 
     @staticmethod
     def _matmul_dtype(value: str | torch.dtype | None) -> torch.dtype | None:
@@ -226,12 +255,41 @@ class ICEMPlanner(MPCPlannerBase):
     def _device(self) -> torch.device:
         return self._mid.device
 
-    def reset(self, mask: torch.Tensor | None = None) -> None:
-        """Forget the planning state (warm-started mean, kept elites).
+    def reset(
+        self, tensordict: TensorDictBase | None = None, **kwargs: Any
+    ) -> TensorDictBase:
+        """Reset the env, as ``reset`` of TorchRL's planners does: ``self.env.reset(...)``.
+
+        TorchRL's ``CEMPlanner(env).reset`` resolves, through
+        ``TensorDictModule``'s attribute fallback, to the wrapped env's
+        ``reset``; this is the same, spelled out. It leaves the planning
+        state alone: see :meth:`reset_plan`.
+
+        Args:
+            tensordict: passed to ``env.reset``.
+            **kwargs: passed to ``env.reset``.
+
+        Returns:
+            What ``env.reset`` returns.
+
+        Examples:
+            See the class example (the same as TorchRL's ``CEMPlanner``).
+        """
+        return self.env.reset(tensordict, **kwargs)
+
+    def reset_plan(self, mask: torch.Tensor | None = None) -> None:
+        """Forget the planning state: the warm-started mean and the kept elites.
+
+        The next call then plans from scratch, as at the start of an episode
+        (what ``"is_init"`` in the input does per env). This was called
+        ``reset`` before; :meth:`reset` is now the env's, as in TorchRL.
 
         Args:
             mask: optional bool tensor over the (flattened) env batch; only the
                 envs where it is True are reset. ``None`` resets all.
+
+        Examples:
+            See the class example.
         """
         if mask is None or self._mean is None:
             self._mean: torch.Tensor | None = None
@@ -309,7 +367,7 @@ class ICEMPlanner(MPCPlannerBase):
             if flag is not None
         ]
         if flags:
-            self.reset(torch.stack(flags, 0).any(0))
+            self.reset_plan(torch.stack(flags, 0).any(0))
 
     # ------------------------------------------------------------- evaluation
     def _reduce(self, rewards: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,9 @@ defaults:
   - model_preset: ${env}_${model}   # the paper's width and training for env x model
   - collector: single               # single | multisync | ray (recipes/configs.py)
   - budget: paper
+  # Log lines go to the console here; the recipe adds the run's cee_us.log itself once the
+  # config is valid (so a run that fails at start-up leaves nothing on disk).
+  - override hydra/job_logging: stdout
 
 hydra:
   run:
@@ -18,6 +21,6 @@ hydra:
   sweep:                # --multirun: one run directory per job, output_dir/<job number>
     dir: ${output_dir}
     subdir: ${hydra.job.num}
-  output_subdir: .hydra
+  output_subdir: null   # config.yaml in the run directory holds the config as run
   job:
     chdir: false

@@ -4,10 +4,11 @@
 defaults:
   - evaluate_schema
   - _self_
+  - override hydra/job_logging: stdout   # nothing on disk before the config is valid
 
 hydra:
   run:
     dir: ${output_dir}
-  output_subdir: .hydra
+  output_subdir: null   # config.yaml in the output directory holds the config as run
   job:
     chdir: false

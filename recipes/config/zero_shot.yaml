@@ -6,6 +6,7 @@ defaults:
   - zero_shot_schema
   - _self_
   - task: stack
+  - override hydra/job_logging: stdout   # nothing on disk before the config is valid
 
 hydra:
   run:
@@ -13,6 +14,6 @@ hydra:
   sweep:
     dir: ${output_dir}
     subdir: ${hydra.job.num}
-  output_subdir: .hydra
+  output_subdir: null   # config.yaml in the output directory holds the config as run
   job:
     chdir: false

@@ -1,5 +1,5 @@
 # @package _global_
-# Every loop tiny: a whole run takes a few minutes on a laptop CPU.
+# Every loop tiny: a whole run takes seconds on a CPU (it shows the workflow, not results).
 env:
   episode_length: 10
   episodes_per_iteration: 2

@@ -1,0 +1,226 @@
+"""Long free-play runs: stopped at any point and resumed, they end as an uninterrupted run.
+
+The stops are real signals (``os.kill`` of this process) sent at chosen points of an
+in-process run of the recipe, so each phase is hit deterministically: inside a round of
+episodes, inside a training phase (mid optimiser step), while a checkpoint is written;
+a subprocess test checks the command-line behaviour (one line, the resume command, the
+exit status, a second Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per_iteration=3",
+         "num_threads=1")
+
+
+def run_in_process(run_dir: Path, *overrides: str) -> int | None:
+    """Run ``cee_us.py`` in this process as the command line would; its exit status (None: 0)."""
+    import cee_us
+    import stopping
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    args = [*SMALL, f"output_dir={run_dir}", *overrides]
+    with initialize_config_dir(str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("cee_us", overrides=args, return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        try:
+            with stopping.StopSignals() as stop:
+                cee_us.free_play(cfg, run_dir, args, stop)
+        except SystemExit as exit_:
+            if not isinstance(exit_.code, int):  # an error message: the caller checks it
+                raise
+            return exit_.code
+    return None
+
+
+def final_state(run_dir: Path) -> tuple[dict, TensorDict]:
+    state = torch.load(run_dir / "resume" / "state.pt", map_location="cpu", weights_only=True)
+    return state, TensorDict.load_memmap(run_dir / "resume" / "buffer" / "storage")
+
+
+def assert_same_run(a_dir: Path, b_dir: Path) -> None:
+    (a, buf_a), (b, buf_b) = final_state(a_dir), final_state(b_dir)
+    assert a["iteration"] == b["iteration"] and b["partial"] is None
+    for key, value in a["model"].items():
+        assert torch.equal(b["model"][key], value), f"model entry {key} differs"
+    assert len(buf_a) == len(buf_b)
+    for key in (("agent", "observation"), ("objects", "observation"), "action"):
+        assert torch.equal(buf_a[key], buf_b[key]), key
+    keys = ("iteration", "buffer_size", "train/loss", "interaction/rel_one_object_time")
+    assert [[h[k] for k in keys] for h in a["history"]] == [[h[k] for k in keys]
+                                                            for h in b["history"]]
+    rows = (b_dir / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == list(range(a["iteration"]))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("full") / "run"
+    assert run_in_process(run_dir) is None
+    return run_dir
+
+
+def sigint_on_call(monkeypatch, owner: object, name: str, call: int) -> list[int]:
+    """Send SIGINT to this process during the ``call``-th call of ``owner.name``."""
+    original, calls = getattr(owner, name), [0]
+
+    def wrapped(*args, **kwargs):
+        calls[0] += 1
+        out = original(*args, **kwargs)
+        if calls[0] == call:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(owner, name, wrapped)
+    return calls
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["mid_episode", "mid_training", "while_checkpointing",
+                                   "last_round_then_training"])
+def test_a_stop_anywhere_resumes_into_the_uninterrupted_run(uninterrupted, tmp_path, monkeypatch,
+                                                            where):
+    import progress
+
+    import utils
+
+    # smoke: 3 rounds of one 10-step episode per iteration, 2 epochs of training.
+    point = {
+        "mid_episode": (progress.RunProgress, "step", 45),  # iteration 2, round 2, step 5
+        "mid_training": (torch.optim.Adam, "step", 3),  # iteration 2's training
+        "while_checkpointing": (utils, "save_checkpoint", 1),  # after iteration 1
+        "last_round_then_training": (progress.RunProgress, "training", 2),
+    }[where]
+    run_dir = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        calls = sigint_on_call(patch, *point)
+        status = run_in_process(run_dir)
+    assert calls[0] >= point[2] and status == 128 + signal.SIGINT
+    stopped, _ = final_state(run_dir)
+    assert stopped["iteration"] < 3
+    # Stopped right after a checkpoint, the checkpoint is the state to resume from.
+    assert (stopped["partial"] is None) == (where == "while_checkpointing")
+    assert run_in_process(run_dir) is None  # resumes (output_dir holds the run)
+    assert_same_run(uninterrupted, run_dir)
+
+
+@pytest.mark.slow
+def test_a_finished_run_extends_into_the_longer_run(uninterrupted, tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_in_process(run_dir, "env.iterations=2") is None
+    assert final_state(run_dir)[0]["iteration"] == 2
+    assert run_in_process(run_dir, "env.iterations=3") is None
+    assert_same_run(uninterrupted, run_dir)
+    # Fewer iterations than done is refused, naming the key.
+    with pytest.raises(SystemExit, match="env.iterations=1 is invalid"):
+        run_in_process(run_dir, "env.iterations=1")
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_the_command_line_saves_and_says_how_to_resume(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "recipes" / "cee_us.py"), *SMALL, "env.iterations=50",
+           f"output_dir={run_dir}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:  # the per-iteration log line, as it happens
+        lines.append(line)
+        if "iteration 2/50:" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    out = "".join(lines) + proc.communicate(timeout=300)[0]
+    assert proc.returncode == 128 + signal.SIGINT, out
+    assert "Traceback" not in out and f"run directory: {run_dir}" in out
+    assert f"output_dir={run_dir}" in out.split("resume with:")[1]
+    log = (run_dir / "cee_us.log").read_text()
+    assert "iteration 1/50:" in log and "ETA" in log and "stopped: saved" in log
+    state, _ = final_state(run_dir)
+    assert state["iteration"] >= 2
+
+
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_local_workers_cleanly_and_the_run_goes_on(tmp_path):
+    """collector=multisync: Ctrl-C reaches the workers too; only the recipe acts on it."""
+    run_dir = tmp_path / "run"
+    args = [*SMALL, "env.episodes_per_iteration=4", "collector=multisync", "collector.workers=2",
+            f"output_dir={run_dir}"]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "cee_us.py"), *args,
+                             "env.iterations=50"], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "iteration 1/50:" in line:
+            os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole group
+            break
+    out = "".join(lines) + proc.communicate(timeout=300)[0]
+    assert proc.returncode == 128 + signal.SIGINT, out
+    assert "Traceback" not in out and "workers' unfinished episodes are dropped" in out, out
+    done = final_state(run_dir)[0]["iteration"]
+    assert done >= 1
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "cee_us.py"), *args,
+                           f"env.iterations={done + 1}"], cwd=tmp_path, env=ENV,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    state, buffer = final_state(run_dir)
+    assert [h["iteration"] for h in state["history"]] == list(range(done + 1))
+    assert len(buffer) == state["history"][-1]["buffer_size"] == (done + 1) * 4 * 10
+
+def test_a_second_signal_exits_at_once():
+    code = ("import os, signal, sys, time; sys.path.insert(0, 'recipes'); import stopping\n"
+            "with stopping.StopSignals():\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    print('asked', flush=True)\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    time.sleep(30)\n"
+            "    print('not reached')\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 128 + signal.SIGINT
+    assert proc.stdout == "asked\n" and "SIGINT again: exiting at once" in proc.stderr
+
+
+@pytest.mark.slow
+def test_resume_latest_finds_the_newest_run_of_the_env_and_model(tmp_path):
+    older, newer = tmp_path / "runs" / "playground_gnn_1", tmp_path / "runs" / "playground_gnn_2"
+    for run_dir in (older, newer):
+        assert run_in_process(run_dir, "env.iterations=1") is None
+    fresh = tmp_path / "runs" / "playground_gnn_3"
+    fresh.mkdir()  # Hydra's new, empty run directory: removed again
+    assert run_in_process(fresh, "resume=latest", "env.iterations=2") is None
+    assert not fresh.exists()
+    assert final_state(newer)[0]["iteration"] == 2 and final_state(older)[0]["iteration"] == 1
+    with pytest.raises(SystemExit, match="holds no construction gnn run"):
+        run_in_process(tmp_path / "runs" / "x", "env=construction", "resume=latest")
+
+
+@pytest.mark.slow
+def test_a_bad_config_leaves_nothing_on_disk(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=construction",
+         "env.num_blocks=-1", f"output_dir={tmp_path / 'run'}"],
+        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [
+        "config error: env.num_blocks: ConstructionSection.num_blocks must be in 1..8, got -1"]
+    assert not (tmp_path / "run").exists()
