@@ -311,8 +311,12 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         video_env = env if env.batch_size == () else utils.make_env(
             cfg.env.name, "free_play", device=device, seed=seed,
             max_episode_steps=episode_length, **cfg.env.env_kwargs())
-        written = video.record_video(video_env, planner, cfg.video_steps, run_dir / "free_play",
-                                     logger)
+        try:
+            written = video.record_video(video_env, planner, cfg.video_steps,
+                                         run_dir / "free_play", logger)
+        except stopping.StopRequested:  # the run itself is complete and saved
+            log.info("stopped while recording the video: no video written")
+            raise SystemExit(stop.exit_status) from None
         log.info("video: %s", written)
         if video_env is not env:
             video_env.close()

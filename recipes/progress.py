@@ -11,6 +11,7 @@ gradient steps every remaining iteration will take.
 
 from __future__ import annotations
 
+import collections
 import datetime
 import logging
 import math
@@ -24,12 +25,17 @@ log = logging.getLogger("cee_us")
 class EtaModel:
     """Remaining time of a free-play run: collection per env step, training per gradient step.
 
+    The rates are recent ones: collection over the last ``window`` rounds of
+    episodes, training from the latest training phase, so the one-off compile
+    time of the first planning call and of the first training phase (20-60 s)
+    fades instead of inflating the ETA of a long run for its first iterations.
+
     Args:
         steps_per_iteration: env steps each iteration collects.
         iterations: the run's iterations.
         steps_per_fit: gradient steps one training phase takes on a buffer of
-            N transitions (``EnsembleTrainer.steps_per_fit``); ``None``: no
-            training (``policy=random`` still trains: pass it anyway).
+            N transitions (``EnsembleTrainer.steps_per_fit``).
+        window: rounds of episodes the collection rate is measured over.
 
     Examples:
         >>> eta = EtaModel(100, 4, steps_per_fit=lambda n: n // 10)
@@ -42,28 +48,28 @@ class EtaModel:
     """
 
     def __init__(self, steps_per_iteration: int, iterations: int,
-                 steps_per_fit: Callable[[int], int]) -> None:
+                 steps_per_fit: Callable[[int], int], window: int = 10) -> None:
         self.steps_per_iteration = int(steps_per_iteration)
         self.iterations = int(iterations)
         self.steps_per_fit = steps_per_fit
-        self._collect = [0, 0.0]  # env steps, seconds
-        self._train = [0, 0.0]  # gradient steps, seconds
+        self._rounds: collections.deque[tuple[int, float]] = collections.deque(maxlen=window)
+        self._training: tuple[int, float] | None = None  # the latest phase's steps, seconds
 
     def add_collection(self, steps: int, seconds: float) -> None:
-        """Record ``steps`` env steps collected in ``seconds``."""
-        self._collect[0] += int(steps)
-        self._collect[1] += float(seconds)
+        """Record a round of ``steps`` env steps collected in ``seconds``."""
+        self._rounds.append((int(steps), float(seconds)))
 
     def add_training(self, gradient_steps: int, seconds: float) -> None:
         """Record one training phase of ``gradient_steps`` steps that took ``seconds``."""
-        self._train[0] += int(gradient_steps)
-        self._train[1] += float(seconds)
+        if gradient_steps > 0:
+            self._training = (int(gradient_steps), float(seconds))
 
     def collection_remaining(self, steps_done: int) -> float | None:
         """Seconds to collect the run's remaining env steps; ``None`` before any was timed."""
-        steps, seconds = self._collect
+        steps = sum(s for s, _ in self._rounds)
         if steps == 0:
             return None
+        seconds = sum(t for _, t in self._rounds)
         return (self.iterations * self.steps_per_iteration - steps_done) * seconds / steps
 
     def remaining(self, steps_done: int, trained: int) -> float | None:
@@ -72,9 +78,9 @@ class EtaModel:
         ``None`` until both a collection and a training phase were timed.
         """
         collect = self.collection_remaining(steps_done)
-        steps, seconds = self._train
-        if collect is None or steps == 0:
+        if collect is None or self._training is None:
             return None
+        steps, seconds = self._training
         future = sum(self.steps_per_fit((i + 1) * self.steps_per_iteration)
                      for i in range(trained, self.iterations))
         return collect + future * seconds / steps
@@ -114,12 +120,18 @@ def iteration_line(iteration: int, iterations: int, metrics: Mapping[str, float]
     """One log line for a finished iteration (1-based in the text).
 
     Examples:
-        >>> iteration_line(0, 250, {"train/loss": 0.01234, "buffer_size": 2000}, 3600.0)
-        'iteration 1/250: train loss 0.0123, buffer 2000, ETA 1:00:00'
+        >>> iteration_line(0, 250, {"train/loss": 0.01234, "time/training": 1234.5,
+        ...                         "buffer_size": 2000}, 3600.0)
+        'iteration 1/250: train loss 0.0123, training s 1234, buffer 2000, ETA 1:00:00'
     """
-    parts = [f"{label} {metrics[key]:.3g}" for key, label in ITERATION_LINE if key in metrics]
+    parts = [f"{label} {_number(metrics[key])}" for key, label in ITERATION_LINE if key in metrics]
     parts.append(f"ETA {format_seconds(eta)}")
     return f"iteration {iteration + 1}/{iterations}: " + ", ".join(parts)
+
+
+def _number(value: float) -> str:
+    """Three significant digits, but large numbers (seconds, buffer sizes) in full."""
+    return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.3g}"
 
 
 class RunProgress:
