@@ -158,34 +158,6 @@ def test_ctrl_c_on_the_command_line_saves_and_says_how_to_resume(tmp_path):
 
 
 
-@pytest.mark.slow
-def test_ctrl_c_stops_local_workers_cleanly_and_the_run_goes_on(tmp_path):
-    """collector=multisync: Ctrl-C reaches the workers too; only the recipe acts on it."""
-    run_dir = tmp_path / "run"
-    args = [*SMALL, "env.episodes_per_iteration=4", "collector=multisync", "collector.workers=2",
-            f"output_dir={run_dir}"]
-    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "cee_us.py"), *args,
-                             "env.iterations=50"], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if "iteration 1/50:" in line:
-            os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole group
-            break
-    out = "".join(lines) + proc.communicate(timeout=300)[0]
-    assert proc.returncode == 128 + signal.SIGINT, out
-    assert "Traceback" not in out and "workers' unfinished episodes are dropped" in out, out
-    done = final_state(run_dir)[0]["iteration"]
-    assert done >= 1
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "cee_us.py"), *args,
-                           f"env.iterations={done + 1}"], cwd=tmp_path, env=ENV,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    state, buffer = final_state(run_dir)
-    assert [h["iteration"] for h in state["history"]] == list(range(done + 1))
-    assert len(buffer) == state["history"][-1]["buffer_size"] == (done + 1) * 4 * 10
-
 def test_a_second_signal_exits_at_once():
     code = ("import os, signal, sys, time; sys.path.insert(0, 'recipes'); import stopping\n"
             "with stopping.StopSignals():\n"

@@ -143,21 +143,29 @@ def test_free_play_and_zero_shot_construction(tmp_path: Path):
     assert proc.returncode != 0 and "trained in 'construction'" in proc.stderr
 
 
-def kill_after_first_checkpoint(run_dir: Path, *overrides: str) -> dict:
-    """Start a free-play run, SIGKILL it once its first checkpoint exists; that checkpoint."""
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=playground",
-         "budget=smoke", f"output_dir={run_dir}", "num_threads=1", *overrides],
-        cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True,  # its workers too
-    )
-    deadline = time.time() + 600
-    while not (run_dir / "resume" / "state.pt").is_file():
-        assert proc.poll() is None, "the run ended before its first checkpoint"
-        assert time.time() < deadline
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+def kill_after_first_checkpoint(run_dir: Path, *overrides: str,
+                                sig: signal.Signals = signal.SIGKILL) -> dict:
+    """Start a free-play run, send ``sig`` to its process group once its first checkpoint
+    exists (SIGKILL: a crash; SIGINT: a terminal's Ctrl-C); the checkpoint it leaves."""
+    log = run_dir.parent / f"{run_dir.name}.out"
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=playground",
+             "budget=smoke", f"output_dir={run_dir}", "num_threads=1", *overrides],
+            cwd=ROOT, env=ENV, stdout=out, stderr=subprocess.STDOUT,
+            start_new_session=True,  # its workers too
+        )
+        deadline = time.time() + 600
+        while not (run_dir / "resume" / "state.pt").is_file():
+            assert proc.poll() is None, "the run ended before its first checkpoint"
+            assert time.time() < deadline
+            time.sleep(0.05)
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=300)
+    if sig == signal.SIGINT:  # a clean stop: one line per event, the resume command
+        text = log.read_text()
+        assert proc.returncode == 128 + signal.SIGINT, text
+        assert "Traceback" not in text and "resume with:" in text, text
     return load_state(run_dir / "resume" / "state.pt")
 
 
@@ -197,11 +205,14 @@ def test_killed_run_resumes_exactly(tmp_path: Path, num_envs: int):
 
 @pytest.mark.slow
 def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_data(tmp_path: Path):
-    """Two local workers: every step planned with the iteration's weights; a killed run goes on."""
+    """Two local workers: every step planned with the iteration's weights; a stopped run goes on.
+
+    Stopped with Ctrl-C, which reaches the workers too (they leave it to the recipe).
+    """
     extra = ("env.iterations=3", "collector=multisync", "collector.workers=2",
              "intrinsic_reward.space=normalized")
     run = tmp_path / "run"
-    first = kill_after_first_checkpoint(run, *extra)
+    first = kill_after_first_checkpoint(run, *extra, sig=signal.SIGINT)
     done = first["iteration"]
     assert 1 <= done < 3 and first["rng"]["env"] is None  # the workers' streams are not saved
     free_play(run, "playground", *extra)
