@@ -216,8 +216,10 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         if at.planner_state is not None:  # after the collector, which calls the policy once
             planner.load_planning_state(at.planner_state)
 
-    # What a stop saves: the generators as the next round starts, the finished rounds.
-    boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+    # What a stop saves: the generators as the next round starts (those of this process's
+    # envs and planner; a scaled-out run's live in its workers), the finished rounds.
+    local = (env, planner) if single else (None, None)
+    boundary = utils.rng_snapshot(*local)
     stats = utils.CollectionStats(at.stats)
     saved_at = (iteration, rounds) if resume_state is not None else None
     probe = utils.base_envs(env)[0]  # the metrics' env constants
@@ -236,7 +238,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                 buffer.extend(utils.flat_transitions(data).cpu())
                 rounds += 1
                 bar.collected(len(buffer), data.numel(), seconds)
-                boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+                boundary = utils.rng_snapshot(*local)
                 continue
 
             # ---------------------------------------------- train on all data so far
@@ -276,7 +278,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             log.info(progress.iteration_line(iteration, cfg.env.iterations, metrics,
                                              bar.remaining()))
             iteration, rounds, stats = iteration + 1, 0, utils.CollectionStats()
-            boundary = utils.rng_snapshot(env if single else None, planner if single else None)
+            boundary = utils.rng_snapshot(*local)
             last = iteration == cfg.env.iterations
             if last or iteration % cfg.checkpoint_every == 0:
                 utils.save_checkpoint(run_dir, iteration, config=cfg, history=history, model=model,

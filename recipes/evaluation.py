@@ -203,7 +203,8 @@ def describe_run(spec: str) -> dict[str, Any]:
         run = {"run": str(spec), "seed": None, "method": str(spec), "checkpoints": None,
                "file": str(file.resolve())}
     first = run.get("file") or next(iter(run["checkpoints"].values()))
-    payload = read_checkpoint(first, checkpoint.FORMAT, checkpoint.WHAT, keys=("config",))  # CheckpointError (a ValueError) naming the problem
+    # CheckpointError (a ValueError) naming the file and its problem.
+    payload = read_checkpoint(first, checkpoint.FORMAT, checkpoint.WHAT, keys=("config",))
     extra, config = payload.get("extra", {}), payload["config"]
     if run["checkpoints"] is None:
         run["checkpoints"] = {extra.get("iteration"): run.pop("file")}

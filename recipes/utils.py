@@ -723,13 +723,6 @@ def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
     plot_history(history, keys, path, f"CEE-US free play ({env_name}): interaction metrics")
 
 
-def short_postfix(metrics: Mapping[str, float]) -> dict[str, str]:
-    """A few numbers for the progress bar."""
-    shown = {"interaction/rel_one_object_time": "one_obj", "train/loss": "loss",
-             "heldout/loss": "heldout", "time/planning": "plan_s"}
-    return {label: f"{metrics[key]:.3g}" for key, label in shown.items() if key in metrics}
-
-
 # --------------------------------------------------------------- checkpoints
 RESUME_DIR = "resume"
 

@@ -27,6 +27,10 @@ from torchrl.envs import EnvBase
 from ceeus_torchrl.keys import SUCCESS
 from ceeus_torchrl.tasks import Task
 
+OVERVIEW_CAMERA = "overview"
+"""Name of each env's fixed camera that frames the scene (:func:`framing_camera`),
+the default camera of :meth:`ObjectCentricMujocoEnv.render`."""
+
 RENDER_SIZE: tuple[int, int] = (480, 640)
 """Default ``(height, width)`` of :meth:`ObjectCentricMujocoEnv.render`: MuJoCo's
 default offscreen framebuffer (640 x 480), so no scene has to enlarge it."""

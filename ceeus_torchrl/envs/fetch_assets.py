@@ -28,7 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ceeus_torchrl.envs._mujoco_base import CameraPose, framing_camera
+from ceeus_torchrl.envs._mujoco_base import OVERVIEW_CAMERA, CameraPose, framing_camera
 from ceeus_torchrl.tasks.blocks import TARGET_RANGE
 
 __all__ = [
@@ -213,9 +213,6 @@ _FINGER_ACTUATORS = """<actuator>
     <position ctrllimited="true" ctrlrange="0 0.2" joint="robot0:r_gripper_finger_joint" kp="30000" name="robot0:r_gripper_finger_joint" user="1"/>
   </actuator>"""
 
-
-OVERVIEW_CAMERA = "overview"
-"""The camera that frames the robot and the blocks (``ConstructionEnv.render``'s default)."""
 
 OVERVIEW_AZIMUTH = 135.0
 """Heading of the overview camera's view (deg, ``MjvCamera`` convention): from in front

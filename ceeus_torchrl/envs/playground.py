@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ceeus_torchrl.envs._mujoco_base import (
+    OVERVIEW_CAMERA,
     CameraPose,
     ObjectCentricMujocoEnv,
     framing_camera,
@@ -108,9 +109,6 @@ AGENT_INIT_RANGE = 1.6
 OBJECT_RADIUS_RANGE = (0.3, 1.4)
 MIN_SPACING_RANGE = (0.4, 0.6)
 
-
-OVERVIEW_CAMERA = "overview"
-"""The camera that frames the whole arena (``PlaygroundEnv.render``'s default)."""
 
 OVERVIEW_AZIMUTH = 90.0
 """Heading of the overview camera's view (deg, ``MjvCamera`` convention): towards +y."""

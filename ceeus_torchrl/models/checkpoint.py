@@ -293,14 +293,14 @@ def checkpoint_path(spec: str | os.PathLike) -> Path:
         path = PRETRAINED_DIR / f"{name}.pt"
         if not path.is_file():
             raise CheckpointError(f"no pretrained model {name!r}; shipped: "
-                             + ", ".join(pretrained_names()))
+                                  + ", ".join(pretrained_names()))
         return path
     path = Path(text)
     if path.is_dir():
         path = path / "checkpoints" / "model_latest.pt"
     if not path.is_file():
         raise CheckpointError(f"{path} does not exist (give a run directory, a .pt file or "
-                         f"{PRETRAINED_PREFIX}NAME)")
+                              f"{PRETRAINED_PREFIX}NAME)")
     return path
 
 

@@ -129,6 +129,23 @@ def _net(model: nn.Module) -> EnsembleDynamicsNet:
     return net
 
 
+def _checked_batch_args(ensemble_size: int, mode: str) -> int:
+    """``ensemble_size`` as an int, after checking it and ``mode`` (:func:`ensemble_batch`)."""
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    if int(ensemble_size) < 1:
+        raise ValueError(f"ensemble_size must be >= 1, got {ensemble_size}")
+    return int(ensemble_size)
+
+
+def _transition_entry(td: TensorDictBase, key: NestedKey, what: str, expected: str) -> torch.Tensor:
+    """``td[key]``, or a ``KeyError`` saying who (``what``) missed it and what was ``expected``."""
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(f"{what}: the transitions lack {key!r}; expected {expected}")
+    return value
+
+
 def _member_permutations(
     ensemble_size: int, num_rows: int, generator: torch.Generator | None
 ) -> torch.Tensor:
@@ -187,11 +204,7 @@ def ensemble_batch(
         >>> ensemble_batch(td, 3, mode="permutation")["i"].sort(dim=1).values[0]
         tensor([0, 1, 2, 3, 4, 5])
     """
-    if mode not in _MODES:
-        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-    e = int(ensemble_size)
-    if e < 1:
-        raise ValueError(f"ensemble_size must be >= 1, got {ensemble_size}")
+    e = _checked_batch_args(ensemble_size, mode)
     if tensordict.batch_dims == 0:
         raise ValueError(
             "ensemble_batch: the transitions need a batch dim, got batch size []"
@@ -248,12 +261,8 @@ class EnsembleBatchTransform(Transform):
         mode: BatchMode = "bootstrap",
         generator: torch.Generator | None = None,
     ) -> None:
-        if mode not in _MODES:
-            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-        if int(ensemble_size) < 1:
-            raise ValueError(f"ensemble_size must be >= 1, got {ensemble_size}")
         super().__init__(in_keys=[], out_keys=[])
-        self.ensemble_size = int(ensemble_size)
+        self.ensemble_size = _checked_batch_args(ensemble_size, mode)
         self.mode: BatchMode = mode
         self.generator = generator
 
@@ -403,13 +412,8 @@ class EnsembleDeltaLoss(LossModule):
         self._out_keys = values
 
     def _read(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        value = tensordict.get(key, None)
-        if value is None:
-            raise KeyError(
-                f"{type(self).__name__}: the batch lacks {key!r}; expected the "
-                f"transition entries {self.in_keys}"
-            )
-        return value
+        return _transition_entry(tensordict, key, type(self).__name__,
+                                f"the transition entries {self.in_keys}")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Loss of a member-first batch ``[E, *B]``.

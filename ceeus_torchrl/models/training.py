@@ -30,6 +30,7 @@ from ceeus_torchrl.models.loss import (
     EnsembleDeltaLoss,
     _member_permutations,
     _net,
+    _transition_entry,
     member_losses,
 )
 from ceeus_torchrl.models.presets import (
@@ -105,16 +106,6 @@ class Transitions:
         return TensorDict(entries, batch_size=self.agent.shape[:-1])
 
 
-def _get(td: TensorDictBase, key, what: str) -> torch.Tensor:
-    value = td.get(key, None)
-    if value is None:
-        raise KeyError(
-            f"{what}: the transitions lack {key!r}; expected the collector layout "
-            "(root state keys + 'action', and ('next', state keys))"
-        )
-    return value
-
-
 def read_transitions(
     data: ReplayBuffer | TensorDictBase,
     *,
@@ -147,7 +138,8 @@ def read_transitions(
         raise ValueError("the transitions need at least one batch dim")
 
     def flat(key, trailing: int) -> torch.Tensor:
-        value = _get(td, key, "read_transitions")
+        value = _transition_entry(td, key, "read_transitions", "the collector layout (root "
+                                 "state keys + 'action', and ('next', state keys))")
         value = value.reshape(-1, *value.shape[value.dim() - trailing :])
         return value.to(device) if device is not None else value
 
