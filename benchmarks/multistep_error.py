@@ -6,13 +6,12 @@ drive to it with a random offset of +-0.15, push it for 10-50 steps, give up
 after a patience of 40 steps). Then each predicts open loop, under the real
 actions, from the start of every 50-step window of held-out rollouts (env
 seed 10, as the original evaluation set), and the script prints the
-cumulative error over the horizon (sum over the 50 steps of the per-step
-error, averaged over windows and members), next to the "predict no change"
-baseline:
-
-* ``state MSE``: mean squared error over all dynamic dims (agent 4 + 4 objects x 6), raw units;
-* ``obj pos``: mean over objects of the L2 error of the object (x, y);
-* ``agent pos``: L2 error of the agent (x, y).
+cumulative error over the horizon (supplementary §D): the squared error of the
+ensemble-mean prediction (each member rolls out its own trajectory; their mean
+is compared at each step), summed over the 50 steps and over the state dims,
+averaged over windows, in raw units, for the agent dims, the object dims and
+all dims, next to the "predict no change" baseline. ``--prediction`` picks
+another reading (``fed_back_mean``, ``per_member``).
 
 Deviation for a short budget: both models train with lr 1e-3 (paper: 1e-4)
 for the same number of epochs on a fixed data set, instead of 25 epochs per
@@ -36,7 +35,9 @@ from _common import set_threads  # noqa: E402
 
 from ceeus_torchrl.keys import OBJECTS_OBS  # noqa: E402
 from ceeus_torchrl.metrics import (  # noqa: E402
+    PARTS,
     directed_random_episodes,
+    error_table,
     multistep_prediction_error,
 )
 from ceeus_torchrl.models import EnsembleTrainer, GNNEnsemble, MLPEnsemble  # noqa: E402
@@ -53,6 +54,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--horizon", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--prediction", default="ensemble_mean",
+                        choices=("ensemble_mean", "fed_back_mean", "per_member"))
     args = parser.parse_args(argv)
     set_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -88,27 +91,19 @@ def main(argv: list[str] | None = None) -> None:
         )
         res = trainer.fit(flat_train, held_out=flat_held)
         train_s = time.perf_counter() - t1
-        errs = multistep_prediction_error(model, held, args.horizon)
+        errs = multistep_prediction_error(model, held, args.horizon, prediction=args.prediction)
         rows[name] = errs
         print(
             f"{name}: trained {res.num_steps} steps in {train_s:.0f} s; one-step held-out loss "
             f"(normalised) {res.held_out_loss.mean():.4f} (members {[round(x, 4) for x in res.held_out_loss.tolist()]})"
         )
-    keys = ["state MSE", "obj pos", "agent pos"]
     print(
-        f"\ncumulative {args.horizon}-step error over {int(next(iter(rows.values()))['windows'])} held-out windows "
-        f"({args.eval_episodes} rollouts), mean over members:"
+        f"\ncumulative {args.horizon}-step squared error over {next(iter(rows.values())).windows} "
+        f"held-out windows ({args.eval_episodes} rollouts), {args.prediction}, raw units:"
     )
-    print(f"{'model':16s}" + "".join(f"{k:>14s}" for k in keys))
-    for name, errs in rows.items():
-        print(f"{name:16s}" + "".join(f"{errs[k]:14.4f}" for k in keys))
-    any_row = next(iter(rows.values()))
-    print(
-        f"{'no change':16s}"
-        + "".join(f"{any_row['no-change ' + k]:14.4f}" for k in keys)
-    )
-    g, m = rows["GNN (w 64)"], rows["MLP (3x128)"]
-    print("MLP / GNN ratio: " + ", ".join(f"{k} {m[k] / g[k]:.2f}" for k in keys))
+    print(error_table(rows), end="")
+    g, m = rows["GNN (w 64)"].cumulative, rows["MLP (3x128)"].cumulative
+    print("MLP / GNN ratio: " + ", ".join(f"{k} {m[k] / g[k]:.2f}" for k in PARTS))
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 

@@ -53,6 +53,9 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from ceeus_torchrl.analysis import heatmaps
+from ceeus_torchrl.analysis.plots import plot_free_play
+from ceeus_torchrl.metrics import heldout_state_error
 from ceeus_torchrl.tasks import get_task
 from ceeus_torchrl.tasks.base import FreePlayTask
 
@@ -78,15 +81,17 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             raise utils.ConfigError("config value resume=latest is invalid with --multirun: "
                                     "give each job's output_dir")
-        found = utils.latest_run(run_dir.parent, raw.env.name, raw.model.name)
+        names = (raw.env.name, raw.model.name, raw.intrinsic_reward.name)
+        found = utils.latest_run(run_dir.parent, *names)
         if found is None:
             raise utils.ConfigError(
-                f"resume=latest: {run_dir.parent} holds no {raw.env.name} {raw.model.name} "
-                "run with a checkpoint")
+                f"resume=latest: {run_dir.parent} holds no {' '.join(names)} run with a "
+                "checkpoint")
         utils.remove_if_empty(run_dir)
         run_dir = found
-        # env= and model= picked the run; its own settings are kept.
-        overrides = [o for o in overrides if not configs.named_keys([o]) & {"env", "model"}]
+        # env=, model= and intrinsic_reward= picked the run; its own settings are kept.
+        overrides = [o for o in overrides
+                     if not configs.named_keys([o]) & {"env", "model", "intrinsic_reward"}]
     resume = utils.find_resume_state(run_dir)
     resume_state, restarted = None, False
     if resume is not None:
@@ -158,7 +163,10 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                                         max_episode_steps=episode_length, **cfg.env.env_kwargs())
         model = utils.make_world_model(cfg.model, env).to(device)
         trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
-        reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
+        # The ensemble's disagreement, or (intrinsic_reward=rnd) an RND module with its
+        # own trainer, trained after the world model in every iteration.
+        reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
+        rnd_trainer = utils.make_rnd_trainer(cfg.intrinsic_reward, reward, seed=cfg.seed)
         planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
                                      seed=cfg.seed, compile=cfg.planner.compile,
                                      matmul_dtype=cfg.planner.matmul_dtype)
@@ -177,6 +185,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                            planner_state=None)
         if resume_state is not None:
             at = utils.load_resume_state(resume, resume_state, model=model, trainer=trainer,
+                                         reward=reward, rnd_trainer=rnd_trainer,
                                          env=env if single else None, buffer=buffer)
             utils.truncate_csv_logs(run_dir / "logs", at.iteration)
             log.info("resuming after %d iterations%s", at.iteration,
@@ -193,8 +202,12 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         if iteration == 0 and rounds == 0:
             logger.log_hparams(utils.hparams(cfg))
 
-        eta = progress.EtaModel(steps_per_iteration, cfg.env.iterations, trainer.steps_per_fit)
-        bar = progress.RunProgress(eta, f"CEE-US {cfg.env.name}", steps_done=len(buffer),
+        def steps_per_fit(transitions: int) -> int:  # the world model's and the RND's
+            rnd_steps = 0 if rnd_trainer is None else rnd_trainer.steps_per_fit(transitions)
+            return trainer.steps_per_fit(transitions) + rnd_steps
+
+        eta = progress.EtaModel(steps_per_iteration, cfg.env.iterations, steps_per_fit)
+        bar = progress.RunProgress(eta, f"{cfg.method} {cfg.env.name}", steps_done=len(buffer),
                                    trained=iteration)
 
         def after_env_step(envs: int) -> None:  # in-process collection: every step
@@ -209,7 +222,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             if single:
                 env.append_transform(utils.StepHook(after_env_step))
             specs = None if single else utils.worker_specs(
-                cfg, env, model if policy is not None else None, seed=seed, device=device)
+                cfg, env, policy, seed=seed, device=device)
             collector = utils.make_collector(
                 cfg, env=env if single else None, policy=policy, specs=specs, device=device,
                 frames_per_batch=round_steps, total_frames=remaining_rounds * round_steps)
@@ -243,19 +256,23 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
 
             # ---------------------------------------------- train on all data so far
             bar.training()
-            before = ({k: v.clone() for k, v in model.state_dict().items()},
-                      copy.deepcopy(trainer.state_dict()))
+            learners = [(model, trainer)] + ([(reward, rnd_trainer)] if rnd_trainer else [])
+            before = [({k: v.clone() for k, v in module.state_dict().items()},
+                       copy.deepcopy(fitter.state_dict())) for module, fitter in learners]
             start = time.perf_counter()
             try:
                 # A stop rolls the training back; the resumed run trains this iteration again.
                 with stop.immediate(), utils.torch_threads(cfg.model.train.num_threads):
                     result = trainer.fit(buffer, held_out=heldout)  # the workers wait meanwhile
+                    rnd_result = rnd_trainer.fit(buffer) if rnd_trainer else None
             except stopping.StopRequested:
-                model.load_state_dict(before[0])
-                trainer.load_state_dict(before[1])
+                for (module, fitter), (weights, fitter_state) in zip(learners, before, strict=True):
+                    module.load_state_dict(weights)
+                    fitter.load_state_dict(fitter_state)
                 raise
             train_time = time.perf_counter() - start
-            bar.trained_iteration(result.num_steps, train_time)
+            bar.trained_iteration(result.num_steps + (rnd_result.num_steps if rnd_result else 0),
+                                  train_time)
             # Every worker plans the next iteration with the new weights and normalisers.
             utils.push_weights(collector, policy)
             planned_with = fingerprint
@@ -264,9 +281,14 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             # ------------------------------------------------------------- log
             collected = buffer[iteration * steps_per_iteration:(iteration + 1) * steps_per_iteration]
             interaction = task.interaction_metrics(probe, collected, wall_check=cfg.wall_check)
+            # Beside the normalised held-out loss: the error in the state's own units, which
+            # compares across runs (each run's normalisers are its own).
+            heldout_error = {} if heldout is None else heldout_state_error(model, heldout)
             metrics = {
                 **{f"interaction/{k}": v for k, v in interaction.items()},
                 **utils.train_metrics(result),
+                **heldout_error,
+                **utils.rnd_metrics(rnd_result),
                 **stats.metrics(),
                 "time/training": train_time,
                 "buffer_size": len(buffer),
@@ -282,10 +304,19 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             last = iteration == cfg.env.iterations
             if last or iteration % cfg.checkpoint_every == 0:
                 utils.save_checkpoint(run_dir, iteration, config=cfg, history=history, model=model,
-                                      trainer=trainer, rng=boundary, buffer=buffer, logger=logger)
+                                      trainer=trainer, reward=reward, rnd_trainer=rnd_trainer,
+                                      rng=boundary, buffer=buffer, logger=logger)
                 saved_at = (iteration, 0)
             if last or iteration % cfg.plot_every == 0:
-                utils.plot_interaction(history, cfg.env.name, run_dir / "interaction_metrics.png")
+                plot_free_play(history, run_dir / "free_play.png",
+                               f"{cfg.method} free play ({cfg.env.name})")
+            if cfg.heatmap_every and (last or iteration % cfg.heatmap_every == 0):
+                with stop.immediate():  # minutes at the paper's bins: Ctrl-C stops it at once
+                    heatmaps.heatmap_for_free_play(
+                        model, cfg.env.name, run_dir / "heatmaps" / f"heatmap_iter_{iteration:04d}.png",
+                        seed=cfg.heldout_seed, env_kwargs=cfg.env.env_kwargs(),
+                        title=f"{cfg.method}, {cfg.env.name}, after iteration {iteration}",
+                        bin_size=cfg.heatmap_bin_size)
     except stopping.StopRequested:
         bar.close()
         if collector is not None:
@@ -296,7 +327,8 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             if saved_at != (iteration, rounds):  # the state the next round starts from
                 utils.save_checkpoint(
                     run_dir, iteration, config=cfg, history=history, model=model, trainer=trainer,
-                    rng=boundary, buffer=buffer, logger=logger,
+                    reward=reward, rnd_trainer=rnd_trainer, rng=boundary, buffer=buffer,
+                    logger=logger,
                     partial={"rounds": rounds, "stats": stats.state_dict()})
             log.info(stop_report(iteration, rounds, rounds_per_iteration,
                                  dropped=bar.bar.n - len(buffer) if single else None))

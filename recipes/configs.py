@@ -21,7 +21,7 @@ import re
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -34,6 +34,7 @@ from ceeus_torchrl.models.layers import INIT_MODES
 from ceeus_torchrl.models.presets import NORMALIZER_MODES
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.planners.icem import MATMUL_DTYPES
+from ceeus_torchrl.rewards import RNDReward, RNDTrainer
 from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
 from ceeus_torchrl.tasks import Task, get_task, task_names
 from ceeus_torchrl.tasks.base import FreePlayTask
@@ -177,8 +178,8 @@ class ModelSection:
     def __post_init__(self) -> None:
         _at_least(self, 1, "hidden", "num_layers")
         _one_of(self, "init", INIT_MODES)
-        # Disagreement needs at least two members.
-        _at_least(self, 2, "ensemble_size")
+        # intrinsic_reward=disagreement needs two (FreePlayConfig checks it).
+        _at_least(self, 1, "ensemble_size")
 
 
 @dataclass
@@ -205,12 +206,59 @@ MODELS: dict[str, tuple[type[ModelSection], type]] = {
 
 @dataclass
 class IntrinsicRewardSection:
+    """The planner's free-play reward (``intrinsic_reward=disagreement|rnd``)."""
+
+    name: str = MISSING
+
+
+@dataclass
+class DisagreementSection(IntrinsicRewardSection):
+    """CEE-US: the ensemble's disagreement (:class:`EnsembleDisagreementReward`)."""
+
+    name: str = "disagreement"
     disagreement: str = "std"  # std (the original) | var
     space: str = "raw"  # raw (the original) | normalized
 
     def __post_init__(self) -> None:
+        _one_of(self, "name", ("disagreement",))
         _one_of(self, "disagreement", DISAGREEMENT_KINDS)
         _one_of(self, "space", DISAGREEMENT_SPACES)
+
+
+@dataclass
+class RNDSection(IntrinsicRewardSection):
+    """The GNN + RND / MLP + RND baselines: a separate RND module's bonus
+    (:class:`RNDReward`, trained by :class:`RNDTrainer` after the world model in
+    every iteration). The option also sets ``model.ensemble_size=1``: the
+    original plans with a single model, not an ensemble, in these baselines."""
+
+    name: str = "rnd"
+    hidden: int = MISSING
+    num_hidden_layers: int = MISSING
+    rep_dim: int = MISSING
+    obs_clip: float = MISSING
+    lr: float = MISSING
+    batch_size: int = MISSING
+    epochs: int = MISSING
+
+    def __post_init__(self) -> None:
+        _one_of(self, "name", ("rnd",))
+        _at_least(self, 1, "hidden", "num_hidden_layers", "rep_dim", "batch_size", "epochs")
+        _require(self, self.obs_clip > 0, "obs_clip", "> 0")
+        _require(self, self.lr > 0, "lr", "> 0")
+
+    def reward_kwargs(self) -> dict[str, Any]:
+        """The :class:`RNDReward` network settings."""
+        return {k: getattr(self, k) for k in ("hidden", "num_hidden_layers", "rep_dim", "obs_clip")}
+
+    def trainer_kwargs(self) -> dict[str, Any]:
+        """The :class:`RNDTrainer` settings."""
+        return {k: getattr(self, k) for k in ("lr", "batch_size", "epochs")}
+
+
+INTRINSIC_REWARDS: dict[str, type[IntrinsicRewardSection]] = {
+    "disagreement": DisagreementSection, "rnd": RNDSection,
+}
 
 
 @dataclass
@@ -296,6 +344,23 @@ class RecipeConfig:
             _at_least(self, 1, "num_threads")
 
 
+def method_name(policy: str, model: str, intrinsic_reward: str = "disagreement") -> str:
+    """The paper's name of a free-play method.
+
+    Examples:
+        >>> method_name("icem", "gnn"), method_name("icem", "mlp"), method_name("random", "gnn")
+        ('CEE-US', 'MLP + iCEM', 'random exploration (GNN)')
+        >>> method_name("icem", "gnn", "rnd"), method_name("icem", "mlp", "rnd")
+        ('GNN + RND', 'MLP + RND')
+    """
+    if policy == "random":
+        return f"random exploration ({model.upper()})"
+    if intrinsic_reward == "rnd":
+        return f"{model.upper()} + RND"
+    return "CEE-US" if model == "gnn" else f"{model.upper()} + iCEM"
+
+
+
 @dataclass
 class FreePlayConfig(RecipeConfig):
     """``cee_us.py``: env and model come from their groups."""
@@ -310,11 +375,15 @@ class FreePlayConfig(RecipeConfig):
     wandb: WandbSection = field(default_factory=WandbSection)
     checkpoint_every: int = 25  # iterations (one is always written at the end)
     plot_every: int = 25  # iterations (one plot is always made at the end)
+    # Uncertainty heatmaps (ceeus_torchrl.analysis.heatmaps) of the model every N iterations
+    # into heatmaps/ (0: none); heatmap_bin_size in metres (None: the paper's, r/10 or 2 cm).
+    heatmap_every: int = 0
+    heatmap_bin_size: float | None = None
     # PLAYGROUND wall metric: position | original (also tests velocities, docs/deviations.md D18)
     wall_check: str = "original"
     heldout_episodes: int = 50  # held-out model-test episodes, collected once (the original: 50)
     heldout_seed: int = 10  # env seed of the held-out set (the original's)
-    intrinsic_reward: IntrinsicRewardSection = field(default_factory=IntrinsicRewardSection)
+    intrinsic_reward: Any = MISSING  # the intrinsic_reward group: disagreement | rnd
     collector: CollectorSection = field(default_factory=CollectorSection)
     ray: RaySection = field(default_factory=RaySection)
     output_dir: str = "runs/cee_us/${env.name}_${model.name}_${now:%Y%m%d-%H%M%S}"
@@ -326,7 +395,18 @@ class FreePlayConfig(RecipeConfig):
         _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
         _one_of(self, "wall_check", ("position", "original"))
         _at_least(self, 1, "checkpoint_every", "plot_every")
-        _at_least(self, 0, "heldout_episodes", "heldout_seed")
+        _at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
+        if self.heatmap_bin_size is not None:
+            _require(self, self.heatmap_bin_size > 0, "heatmap_bin_size", "> 0 (metres) or null")
+        if self.heatmap_every and self.model.ensemble_size < 2:
+            raise ValueError(
+                f"FreePlayConfig.heatmap_every needs an ensemble (the heatmaps show its "
+                f"disagreement): model.ensemble_size >= 2, got {self.model.ensemble_size}")
+        if self.intrinsic_reward.name == "disagreement" and self.model.ensemble_size < 2:
+            raise ValueError(
+                f"FreePlayConfig.model.ensemble_size must be >= 2 with "
+                f"intrinsic_reward=disagreement (a spread needs two members), "
+                f"got {self.model.ensemble_size}")
         # Every worker collects the same whole number of batches of num_envs episodes.
         batches = self.env.episodes_per_iteration // self.env.num_envs
         if batches % self.collector.workers:
@@ -335,6 +415,11 @@ class FreePlayConfig(RecipeConfig):
                 f"env.num_envs ({self.env.episodes_per_iteration} / {self.env.num_envs} = "
                 f"{batches}), got {self.collector.workers}"
             )
+
+    @property
+    def method(self) -> str:
+        """The paper's name of this free-play method (:func:`method_name`)."""
+        return method_name(self.policy, self.model.name, self.intrinsic_reward.name)
 
     @property
     def envs_per_iteration(self) -> int:
@@ -481,9 +566,191 @@ class EvaluateConfig:
                 if getattr(self.planner, f.name) is not None}
 
 
+@dataclass
+class BudgetedConfig:
+    """An analysis recipe's config whose ``budget`` (``paper`` | ``smoke``) fills in the
+    settings left at ``None`` (:meth:`resolved`) from the class's ``BUDGETS``.
+
+    A plain key, not the free-play ``budget`` group: the analysis recipes' configs
+    (``config/analysis/``) have no group of that name, so ``budget=smoke`` sets it.
+    """
+
+    BUDGETS: ClassVar[dict[str, dict[str, Any]]] = {}
+    budget: str = "paper"
+
+    def __post_init__(self) -> None:
+        _one_of(self, "budget", tuple(self.BUDGETS))
+
+    def resolved(self, name: str) -> Any:
+        """``name``'s value: as given, else the budget's (``None`` where it has none)."""
+        value = getattr(self, name)
+        return self.BUDGETS[self.budget].get(name) if value is None else value
+
+
+ANALYSE_BUDGETS: dict[str, dict[str, int]] = {
+    "paper": {"episodes": 50, "horizon": 50},  # supplementary §D: 50 rollouts, H = 50
+    "smoke": {"episodes": 2, "horizon": 10, "episode_length": 20},
+}
+"""``analyse.py``'s held-out set and horizon per ``budget=`` option (where not given)."""
+
+
+@dataclass
+class AnalyseConfig(BudgetedConfig):
+    """``analyse.py``: the multi-step prediction error of checkpoints (Fig. S6).
+
+    ``checkpoints``: checkpoint files, free-play run directories (their
+    ``checkpoints/model_latest.pt``) or ``pretrained:NAME``, all of one env;
+    ``labels``: their names in the table and figure (default: the model
+    class and the checkpoint). ``episodes`` held-out episodes of
+    ``episode_length`` steps (``None``: the budget's; the env's held-out
+    length) from the env's held-out generator with env seed ``seed`` (the
+    free-play held-out seed 10), ``horizon`` open-loop steps from every
+    ``stride`` steps (``None``: non-overlapping windows). ``prediction`` and
+    ``error``: see ``multistep_prediction_error``. ``budget`` is the
+    ``budget=`` option (``paper``: 50 episodes, horizon 50; ``smoke``: tiny).
+    """
+
+    checkpoints: list[str] = MISSING
+    labels: list[str] | None = None
+    episodes: int | None = None
+    episode_length: int | None = None
+    horizon: int | None = None
+    stride: int | None = None
+    seed: int = 10
+    prediction: str = "ensemble_mean"
+    error: str = "squared"
+    device: str = "cpu"
+    num_threads: int | None = 1
+    output_dir: str = "runs/analyse/${now:%Y%m%d-%H%M%S}"
+    BUDGETS: ClassVar[dict[str, dict[str, Any]]] = ANALYSE_BUDGETS
+
+    def __post_init__(self) -> None:
+        from ceeus_torchrl.metrics.prediction_error import ERRORS, PREDICTIONS
+
+        super().__post_init__()
+        _require(self, len(self.checkpoints) > 0, "checkpoints",
+                 "a non-empty list of checkpoints, run directories or pretrained:NAME")
+        if self.labels is not None:
+            _require(self, len(self.labels) == len(self.checkpoints), "labels",
+                     f"a list of {len(self.checkpoints)} names, one per checkpoint")
+        _one_of(self, "prediction", PREDICTIONS)
+        _one_of(self, "error", ERRORS)
+        _require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+                 "device", "'cpu', 'cuda' or 'cuda:N'")
+        _at_least(self, 0, "seed")
+        for name in ("episodes", "episode_length", "horizon", "stride", "num_threads"):
+            if getattr(self, name) is not None:
+                _at_least(self, 1, name)
+        length, horizon = self.resolved("episode_length"), self.resolved("horizon")
+        if length is not None:
+            _require(self, length >= horizon, "episode_length", f">= horizon ({horizon})")
+
+
+def register_analyse() -> None:
+    """Store ``analyse.py``'s schema."""
+    ConfigStore.instance().store(name="analyse_schema", node=OmegaConf.structured(AnalyseConfig))
+
+
+@dataclass
+class PlotsConfig:
+    """``plots.py``: the free-play figure of finished or stopped runs.
+
+    ``runs``: free-play run directories; runs of one method (same env,
+    model, policy and intrinsic reward) are its seeds, drawn as their mean
+    with ``spread`` shaded (``minmax``: the seeds' range; ``std``: ±1 std).
+    """
+
+    runs: list[str] = MISSING
+    spread: str = "minmax"
+    title: str | None = None
+    output_dir: str = "runs/plots/${now:%Y%m%d-%H%M%S}"
+
+    def __post_init__(self) -> None:
+        _require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play run directories")
+        _one_of(self, "spread", ("minmax", "std"))
+
+
+def register_plots() -> None:
+    """Store ``plots.py``'s schema."""
+    ConfigStore.instance().store(name="plots_schema", node=OmegaConf.structured(PlotsConfig))
+
+
 def register_evaluate() -> None:
     """Store ``evaluate.py``'s schema."""
     ConfigStore.instance().store(name="evaluate_schema", node=OmegaConf.structured(EvaluateConfig))
+
+
+# ------------------------------------------------------------- heatmaps
+HEATMAP_BUDGETS: dict[str, dict[str, Any]] = {
+    "paper": {"compile": True},
+    "smoke": {"cells": 16, "num_actions": 2, "compile": False},  # a compile would take longer
+}
+"""``heatmaps.py``'s values per ``budget=`` option (where not given)."""
+
+
+@dataclass
+class HeatmapConfig(BudgetedConfig):
+    """``heatmaps.py``: uncertainty heatmaps of world-model checkpoints (Figs. 3, S4, S5).
+
+    ``checkpoints``: checkpoint files, free-play run directories (all their
+    ``checkpoints/model_iter_*.pt``, or those of ``iterations``) or
+    ``pretrained:NAME``, all of one env. ``seed``: the env seed of the
+    recorded state (the env's reset state: objects where the env places
+    them; also seeds CONSTRUCTION's random actions). ``num_objects``: its
+    object count (``None``: the first run directory's own free-play objects,
+    else the env's free-play default). ``bin_size`` (m), ``num_actions``,
+    ``half_extent`` (m): ``None`` takes the library's defaults (PLAYGROUND:
+    r/10 = 1 cm, 8 unit actions, the whole floor +-2 m; CONSTRUCTION: 2 cm,
+    100 random actions, 80 cm square around the gripper). ``cells``: cells
+    per side, overriding ``bin_size`` (``2 half_extent / cells``).
+    ``velocity``: the placed agent at rest (``zero``) or with the recorded
+    velocity. ``reduction``: ``mean`` or ``max`` over the actions.
+    ``shared_scale``: one colour scale for the panel. ``compile``:
+    ``torch.compile`` the evaluation of a chunk of cells (about 1.8x faster
+    after a 10-30 s compile; ``None``: the budget's, on for ``paper``).
+    ``budget``: ``smoke`` gives 16 x 16 cells, 2 actions and no compile where
+    ``cells``, ``num_actions`` and ``compile`` are not given.
+    """
+
+    checkpoints: list[str] = MISSING
+    iterations: list[int] | None = None
+    seed: int = 0
+    num_objects: int | None = None
+    bin_size: float | None = None
+    cells: int | None = None
+    num_actions: int | None = None
+    half_extent: float | None = None
+    velocity: str = "zero"
+    reduction: str = "mean"
+    shared_scale: bool = True
+    chunk_size: int = 2048
+    compile: bool | None = None
+    device: str = "cpu"
+    num_threads: int | None = 1
+    output_dir: str = "runs/heatmaps/${now:%Y%m%d-%H%M%S}"
+    BUDGETS: ClassVar[dict[str, dict[str, Any]]] = HEATMAP_BUDGETS
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require(self, len(self.checkpoints) > 0, "checkpoints",
+                 "a non-empty list of checkpoints, run directories or pretrained:NAME")
+        _at_least(self, 0, "seed")
+        _at_least(self, 1, "chunk_size")
+        for name in ("num_objects", "cells", "num_actions", "num_threads"):
+            if getattr(self, name) is not None:
+                _at_least(self, 1, name)
+        for name in ("bin_size", "half_extent"):
+            if getattr(self, name) is not None:
+                _require(self, getattr(self, name) > 0, name, "> 0 (metres)")
+        _one_of(self, "velocity", ("zero", "recorded"))
+        _one_of(self, "reduction", ("mean", "max"))
+        _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
+                 "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+
+def register_heatmaps() -> None:
+    """Store ``heatmaps.py``'s schema."""
+    ConfigStore.instance().store(name="heatmaps_schema", node=OmegaConf.structured(HeatmapConfig))
 
 
 # ------------------------------------------------------- planner.profile
@@ -539,9 +806,18 @@ def schema(config: type[RecipeConfig], **sections: type) -> DictConfig:
 
 def free_play_node(saved: Mapping[str, Any]) -> DictConfig:
     """A saved free-play config (a resumed run's) as a typed node again."""
+    saved = saved_free_play_config(saved)
     node = schema(FreePlayConfig, env=ENV_SECTIONS[saved["env"]["name"]],
-                  model=MODELS[saved["model"]["name"]][0])
+                  model=MODELS[saved["model"]["name"]][0],
+                  intrinsic_reward=INTRINSIC_REWARDS[saved["intrinsic_reward"]["name"]])
     return OmegaConf.merge(node, saved)
+
+
+def saved_free_play_config(saved: Mapping[str, Any]) -> dict[str, Any]:
+    """A saved free-play config in this version's layout (older runs name no intrinsic reward)."""
+    saved = dict(saved)
+    saved["intrinsic_reward"] = {"name": "disagreement", **saved.get("intrinsic_reward", {})}
+    return saved
 
 
 def _node(section: type, **values: Any) -> DictConfig:
@@ -556,7 +832,8 @@ def _defaults(cls: type) -> dict[str, Any]:
 
 
 def register_free_play() -> None:
-    """Store ``cee_us.py``'s schema and its ``env``, ``model``, ``model_preset`` and ``collector`` options."""
+    """Store ``cee_us.py``'s schema and its ``env``, ``model``, ``model_preset``,
+    ``intrinsic_reward`` and ``collector`` options."""
     cs = ConfigStore.instance()
     cs.store(name="cee_us_schema", node=schema(FreePlayConfig))
     for name in COLLECTORS:  # scaled-out collectors start with two workers
@@ -572,6 +849,13 @@ def register_free_play() -> None:
                          iterations=task.iterations, **objects),
             "planner": dataclasses.asdict(task.planner_config()),
         })
+    cs.store(group="intrinsic_reward", name="disagreement", node=_node(DisagreementSection))
+    rnd = {**_defaults(RNDReward), **_defaults(RNDTrainer)}
+    names = {f.name for f in dataclasses.fields(RNDSection)} - {"name"}
+    cs.store(group="intrinsic_reward", name="rnd", package="_global_", node={
+        "intrinsic_reward": _node(RNDSection, **{k: rnd[k] for k in names}),
+        "model": {"ensemble_size": 1},  # the original's RND baselines plan with one model
+    })
     for kind, (section, model_class) in MODELS.items():
         defaults = _defaults(model_class)
         names = {f.name for f in dataclasses.fields(section)} - {"name", "hidden", "train"}

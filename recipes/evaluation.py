@@ -25,7 +25,7 @@ from typing import Any
 
 import configs
 import torch
-from configs import TaskSpec
+from configs import TaskSpec, method_name
 
 from ceeus_torchrl.metrics import episode_score
 from ceeus_torchrl.planners import ICEMConfig
@@ -196,7 +196,8 @@ def describe_run(spec: str) -> dict[str, Any]:
         if not files:
             raise ValueError(f"{path}: the run has no checkpoint yet (checkpoints/model_iter_*.pt)")
         run = {"run": str(path.resolve()), "seed": int(saved.seed),
-               "method": method_name(saved.policy, saved.model.name),
+               "method": method_name(saved.policy, saved.model.name, OmegaConf.select(
+                   saved, "intrinsic_reward.name", default="disagreement")),
                "checkpoints": {int(f.stem.rsplit("_", 1)[1]): str(f.resolve()) for f in files}}
     else:
         file = checkpoint_path(spec)  # CheckpointError (a ValueError) naming the problem
@@ -209,18 +210,6 @@ def describe_run(spec: str) -> dict[str, Any]:
     if run["checkpoints"] is None:
         run["checkpoints"] = {extra.get("iteration"): run.pop("file")}
     return {**run, "env": extra.get("env"), "fixed_objects": config.get("num_objects")}
-
-
-def method_name(policy: str, model: str) -> str:
-    """The paper's name of a free-play method.
-
-    Examples:
-        >>> method_name("icem", "gnn"), method_name("icem", "mlp"), method_name("random", "gnn")
-        ('CEE-US', 'MLP + iCEM', 'random exploration (GNN)')
-    """
-    if policy == "random":
-        return f"random exploration ({model.upper()})"
-    return "CEE-US" if model == "gnn" else f"{model.upper()} + iCEM"
 
 
 def parse_task(env: str, text: str, forms: str) -> TaskSpec:

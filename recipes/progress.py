@@ -107,6 +107,8 @@ ITERATION_LINE = (
     ("interaction/rel_obj_flip_time", "flips"),
     ("train/loss", "train loss"),
     ("heldout/loss", "held-out loss"),
+    ("heldout/error_objects", "held-out object MSE"),
+    ("rnd/loss", "RND loss"),
     ("time/planning", "planning s"),
     ("time/simulation", "simulation s"),
     ("time/training", "training s"),

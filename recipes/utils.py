@@ -19,14 +19,10 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
 # Headless MuJoCo rendering (videos only): EGL where the library exists. mujoco
 # imports the named backend at import time, so never name a missing one.
 os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "disable")
-matplotlib.use("Agg")
 import configs  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
@@ -42,7 +38,7 @@ if TYPE_CHECKING:
 
     from ceeus_torchrl.models import EnsembleTrainer, EnsembleWorldModel
     from ceeus_torchrl.planners import ICEMConfig, ICEMPlanner
-    from ceeus_torchrl.rewards import EnsembleDisagreementReward
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward, RNDReward, RNDTrainer
 
 
 class ConfigError(SystemExit):
@@ -97,15 +93,19 @@ def log_file(path: Path) -> Iterator[None]:
         handler.close()
 
 
-def latest_run(parent: Path, env: str, model: str) -> Path | None:
-    """The run in ``parent`` of ``env`` and ``model`` whose checkpoint is newest (``resume=latest``)."""
+def latest_run(parent: Path, env: str, model: str,
+               intrinsic_reward: str = "disagreement") -> Path | None:
+    """The run in ``parent`` of ``env``, ``model`` and ``intrinsic_reward`` whose
+    checkpoint is newest (``resume=latest``)."""
     found = []
     for run_dir in parent.iterdir() if parent.is_dir() else ():
         folder = find_resume_state(run_dir) if run_dir.is_dir() else None
         if folder is None or not (run_dir / "config.yaml").is_file():
             continue
         saved = OmegaConf.load(run_dir / "config.yaml")
-        if OmegaConf.select(saved, "env.name") == env and OmegaConf.select(saved, "model.name") == model:
+        names = (OmegaConf.select(saved, "env.name"), OmegaConf.select(saved, "model.name"),
+                 OmegaConf.select(saved, "intrinsic_reward.name", default="disagreement"))
+        if names == (env, model, intrinsic_reward):
             found.append(((folder / "state.pt").stat().st_mtime, run_dir))
     return max(found)[1] if found else None
 
@@ -150,25 +150,6 @@ def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | N
 def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
-
-
-def plot_history(history: list[dict], keys: Iterable[str], path: Path, title: str) -> None:
-    """Plot metrics (one line each) over iterations and save a PNG atomically."""
-    keys = list(keys)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    iterations = [h["iteration"] for h in history]
-    for key in keys:
-        ax.plot(iterations, [h.get(key, math.nan) for h in history], marker="o", label=key)
-    ax.set_xlabel("free-play iteration")
-    ax.set_ylabel("fraction of time steps")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------ factories
@@ -224,11 +205,19 @@ def make_planner(config: ICEMConfig, env: EnvBase, model: EnsembleWorldModel, re
     return ICEMPlanner(model_env, config, seed=seed, compile=compile, matmul_dtype=matmul_dtype)
 
 
-def make_disagreement_reward(section: configs.IntrinsicRewardSection,
-                             model: EnsembleWorldModel) -> EnsembleDisagreementReward:
-    """The intrinsic reward; normalised units read the model's target normaliser scales."""
-    from ceeus_torchrl.rewards import EnsembleDisagreementReward
+def make_intrinsic_reward(section: configs.IntrinsicRewardSection, model: EnsembleWorldModel,
+                          env: EnvBase | None) -> EnsembleDisagreementReward | RNDReward:
+    """The planner's intrinsic reward of ``section``: the ensemble's disagreement (its
+    normalised units read the model's target normaliser scales), or a new RND module
+    for the state of ``env`` (only read for RND), on the model's device."""
+    from ceeus_torchrl.rewards import EnsembleDisagreementReward, RNDReward
 
+    if section.name == "rnd":
+        dims = env_dims(env)
+        num_objects = env.observation_spec["objects", "observation"].shape[-2]
+        device = next(model.parameters()).device
+        return RNDReward(dims["agent_dim"], dims["object_dim"], num_objects,
+                         **section.reward_kwargs()).to(device)
     # The model's output (delta) normalisers themselves, not their scale tensors: the
     # reward reads their current scales, also after a weight sync replaced the buffers
     # (TorchRL's first sync of a worker does).
@@ -236,6 +225,16 @@ def make_disagreement_reward(section: configs.IntrinsicRewardSection,
                "object_scale": model.module.object_delta_norm}
               if section.space == "normalized" else {})
     return EnsembleDisagreementReward(section.disagreement, section.space, **scales)
+
+
+def make_rnd_trainer(section: configs.IntrinsicRewardSection, reward: torch.nn.Module, *,
+                     seed: int) -> RNDTrainer | None:
+    """The RND module's trainer for ``intrinsic_reward=rnd`` (``None`` otherwise)."""
+    from ceeus_torchrl.rewards import RNDTrainer
+
+    if section.name != "rnd":
+        return None
+    return RNDTrainer(reward, **section.trainer_kwargs(), seed=seed)
 
 
 def make_trainer(train: configs.TrainSection, model: EnsembleWorldModel, *,
@@ -363,7 +362,7 @@ class WorkerSpec:
     model: Any = None  # configs.ModelSection; None: policy=random
     planner: Any = None  # configs.PlannerSection
     intrinsic_reward: Any = None  # configs.IntrinsicRewardSection
-    weights: dict | None = None  # the model's state_dict when the collector starts
+    weights: dict | None = None  # the policy's weights (model and reward) when the collector starts
 
 
 def worker_env(spec: WorkerSpec) -> EnvBase:
@@ -387,15 +386,16 @@ def worker_policy(spec: WorkerSpec) -> PlanningPolicy:
     probe = make_env(spec.env, "free_play", device=spec.device, seed=0,
                      max_episode_steps=spec.episode_length, **spec.env_kwargs)
     model = make_world_model(spec.model, probe).to(spec.device)
-    model.load_state_dict(spec.weights)
-    reward = make_disagreement_reward(spec.intrinsic_reward, model)
+    reward = make_intrinsic_reward(spec.intrinsic_reward, model, probe)
     planner = make_planner(spec.planner.icem(), probe, model, reward, seed=spec.planner_seed,
                            compile=spec.planner.compile, matmul_dtype=spec.planner.matmul_dtype)
     probe.close()
-    return PlanningPolicy(planner, model, reward)
+    policy = PlanningPolicy(planner, model, reward)
+    policy.load_state_dict(spec.weights)
+    return policy
 
 
-def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, model: EnsembleWorldModel | None,
+def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, policy: PlanningPolicy | None,
                  *, seed: int, device: torch.device) -> list[WorkerSpec]:
     """One :class:`WorkerSpec` per worker: distinct, deterministic env and planner seeds.
 
@@ -407,8 +407,8 @@ def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, model: EnsembleWor
     """
     k, workers = cfg.env.num_envs, cfg.collector.workers
     seeds = env_seeds(probe, seed, workers * k)
-    weights = None if model is None else {n: t.detach().cpu().clone()
-                                          for n, t in model.state_dict().items()}
+    weights = None if policy is None else {n: t.detach().cpu().clone()
+                                           for n, t in policy.state_dict().items()}
     icem = cfg.policy == "icem"
     return [WorkerSpec(
         env=cfg.env.name, env_kwargs=cfg.env.env_kwargs(), episode_length=cfg.env.episode_length,
@@ -508,11 +508,12 @@ def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
 
 
 def push_weights(collector: BaseCollector, policy: PlanningPolicy | None) -> None:
-    """Send the world model's current parameters AND buffers (normalisers) to every worker.
+    """Send the world model's and the reward's current parameters AND buffers (normalisers,
+    an RND module's running statistics) to every worker.
 
-    TorchRL's ``update_policy_weights_`` with the weights of ``policy`` (only
-    its world model is a submodule); the workers copy them into their own
-    model in place, acknowledged before the next collection starts. A no-op
+    TorchRL's ``update_policy_weights_`` with the weights of ``policy`` (its
+    world model and intrinsic reward are its submodules); the workers copy
+    them into their own modules in place, acknowledged before the next collection starts. A no-op
     for the in-process collector (its policy is the trainer's model) and for
     ``policy=random``.
     """
@@ -555,6 +556,13 @@ def train_metrics(result) -> dict[str, float]:
     return out
 
 
+def rnd_metrics(result) -> dict[str, float]:
+    """The RND module's training of one iteration (none without ``intrinsic_reward=rnd``)."""
+    if result is None:
+        return {}
+    return {"rnd/loss": result.loss[-1].item(), "rnd/steps": result.num_steps}
+
+
 PLANNING_KEY = "planning"
 """Root key of what :class:`PlanningPolicy` records per step (never stored in the replay buffer)."""
 
@@ -568,10 +576,12 @@ def reward_scales(reward: torch.nn.Module | None) -> list[torch.Tensor]:
 
 
 def weights_fingerprint(model: torch.nn.Module, reward: torch.nn.Module | None = None) -> int:
-    """A 52-bit hash of every parameter and buffer of ``model`` and of ``reward``'s scales.
+    """A 52-bit hash of every parameter and buffer of ``model`` and ``reward``, and of
+    ``reward``'s scales.
 
     Normalisers are buffers, so they count; so do the scale tensors a
-    ``space="normalized"`` disagreement reward divides by (plain attributes).
+    ``space="normalized"`` disagreement reward divides by (plain attributes)
+    and an RND reward's networks and running statistics.
     Equal weights give equal fingerprints on any machine; 52 bits so that the
     value survives a float64 metric exactly.
 
@@ -587,6 +597,8 @@ def weights_fingerprint(model: torch.nn.Module, reward: torch.nn.Module | None =
     digest = hashlib.blake2b(digest_size=8)
     tensors = sorted(model.state_dict().items())
     tensors += [(f"reward.{i}", scale) for i, scale in enumerate(reward_scales(reward))]
+    if reward is not None:  # an RND module's networks and statistics
+        tensors += sorted((f"reward.{k}", v) for k, v in reward.state_dict().items())
     for name, tensor in tensors:
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
@@ -601,24 +613,26 @@ class PlanningPolicy(TensorDictModuleBase):
     the call used), ``time`` (the call's seconds, split evenly over the envs
     of the batch), ``best_cost`` (each env's lowest cost of the last CEM
     iteration) and ``nan_costs`` (the call's NaN candidate costs, split
-    likewise). Only the world model is a registered submodule, so
-    ``TensorDict.from_module(policy)`` is exactly its parameters and buffers
-    (normalisers included): the weights a collector sends to its workers.
+    likewise). The world model and the reward are its registered
+    submodules, so ``TensorDict.from_module(policy)`` is exactly their
+    parameters and buffers (normalisers and an RND module's statistics
+    included; the disagreement reward has none): the weights a collector
+    sends to its workers.
 
     Args:
         planner: the :class:`~ceeus_torchrl.planners.ICEMPlanner` over ``model``.
         model: the world model the planner imagines with.
         reward: the planner's intrinsic reward (for ``space="normalized"`` it
-            reads ``model``'s normalisers, :func:`make_disagreement_reward`).
+            reads ``model``'s normalisers, :func:`make_intrinsic_reward`).
     """
 
     def __init__(self, planner: ICEMPlanner, model: EnsembleWorldModel,
                  reward: torch.nn.Module) -> None:
         super().__init__()
         self.model = model
-        # Not submodules: the planner's world model IS self.model.
+        self.reward = reward
+        # Not a submodule: the planner's world model and reward ARE these two.
         self.__dict__["planner"] = planner
-        self.__dict__["reward"] = reward
         self.in_keys = list(planner.in_keys)
         self.out_keys = [*planner.out_keys, *((PLANNING_KEY, k) for k in
                                              ("fingerprint", "time", "best_cost", "nan_costs"))]
@@ -717,12 +731,6 @@ class StepHook(Transform):
         return next_tensordict
 
 
-# ------------------------------------------------------------------ free play
-def plot_interaction(history: list[dict], env_name: str, path: Path) -> None:
-    keys = sorted(k for k in history[-1] if k.startswith("interaction/"))
-    plot_history(history, keys, path, f"CEE-US free play ({env_name}): interaction metrics")
-
-
 # --------------------------------------------------------------- checkpoints
 RESUME_DIR = "resume"
 
@@ -776,7 +784,7 @@ def _set_rng_state(state: Mapping, env) -> bool:
 
 
 def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayConfig, history,
-                    model, trainer, rng: dict, buffer, logger=None,
+                    model, trainer, rng: dict, buffer, logger=None, reward=None, rnd_trainer=None,
                     partial: Mapping[str, Any] | None = None) -> None:
     """Write the world-model checkpoint and the full resume state, both atomically.
 
@@ -785,6 +793,8 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
     the model with its normalisers (``model_iter_0250.pt`` is the model after
     250 iterations, the original's ``checkpoints_249``). ``resume/`` holds
     the resolved config and everything an exact resume needs: optimiser, the
+    intrinsic reward's state (``reward``: an RND module's networks and
+    statistics, and ``rnd_trainer``'s optimiser; the disagreement reward has none), the
     generators of :func:`rng_snapshot` ``rng`` (each env's of a batched env and
     the planner's; ``None`` for scaled-out collectors, whose envs and planners
     live in their workers), the iteration counter, the metric history and the
@@ -819,6 +829,8 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
         "history": history,
         "model": model.state_dict(),
         "trainer": trainer.state_dict(),
+        "reward": {} if reward is None else reward.state_dict(),
+        "rnd_trainer": None if rnd_trainer is None else rnd_trainer.state_dict(),
         "rng": rng,
         "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
     }
@@ -839,7 +851,8 @@ RESUME_FORMAT = "ceeus_torchrl/free_play_resume/1"
 
 RESUMABLE_KEYS = (
     "resume", "device", "num_threads", "logger", "wandb", "video", "video_steps",
-    "plot_every", "checkpoint_every", "collector", "ray", "output_dir",
+    "plot_every", "checkpoint_every", "heatmap_every", "heatmap_bin_size", "collector", "ray",
+    "output_dir",
     "model.train.num_threads", "model.train.compile",
 )
 """Keys (and sections) a resumed run may change; every other setting is the run's own.
@@ -963,7 +976,8 @@ class Resumed:
     """``None`` where the envs' generators could not be restored (see :func:`load_resume_state`)."""
 
 
-def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env, buffer) -> Resumed:
+def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env, buffer,
+                      reward=None, rnd_trainer=None) -> Resumed:
     """Restore a run from its resume ``state`` (all but the planner, see below).
 
     ``env``: the in-process collection env (``None`` for scaled-out
@@ -983,6 +997,10 @@ def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env, buff
 
     model.load_state_dict(state["model"])
     trainer.load_state_dict(state["trainer"])
+    if reward is not None:  # resume states of older versions hold no reward state
+        reward.load_state_dict(state.get("reward", {}))
+    if rnd_trainer is not None:
+        rnd_trainer.load_state_dict(state["rnd_trainer"])
     exact = _set_rng_state(state["rng"], env)
     saved = state["config"]["env"]
     saved_size = saved["iterations"] * saved["episodes_per_iteration"] * saved["episode_length"]

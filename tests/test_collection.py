@@ -47,7 +47,7 @@ def _parts(cfg: configs.FreePlayConfig, num_envs: int):
                                     max_episode_steps=cfg.env.episode_length,
                                     **cfg.env.env_kwargs())
     model = utils.make_world_model(cfg.model, env)
-    reward = utils.make_disagreement_reward(cfg.intrinsic_reward, model)
+    reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
     planner = utils.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed,
                                  compile=False, matmul_dtype="float32")
     return env, model, reward, planner, utils.PlanningPolicy(planner, model, reward)
@@ -160,7 +160,7 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     """
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2", f"collector={collector_name}")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = utils.worker_specs(cfg, env, model, seed=cfg.seed, device=CPU)
+    specs = utils.worker_specs(cfg, env, policy, seed=cfg.seed, device=CPU)
     steps = cfg.env.episodes_per_iteration * cfg.env.episode_length
     collector = utils.make_collector(cfg, env=None, policy=policy, specs=specs, device=CPU,
                                      total_frames=iterations * steps)
@@ -261,8 +261,8 @@ def test_collector_ray_without_ray_fails_at_start_up_naming_the_install(tmp_path
 
 def test_worker_specs_carry_the_trainers_weights_and_one_thread():
     cfg = _cfg("collector=multisync")
-    env, model, reward, _, _ = _parts(cfg, num_envs=1)
-    specs = utils.worker_specs(cfg, env, model, seed=3, device=CPU)
+    env, model, reward, _, policy = _parts(cfg, num_envs=1)
+    specs = utils.worker_specs(cfg, env, policy, seed=3, device=CPU)
     assert [s.threads for s in specs] == [1, 1]
     policy = utils.worker_policy(dataclasses.replace(specs[1], threads=torch.get_num_threads()))
     assert utils.weights_fingerprint(policy.model, policy.reward) == utils.weights_fingerprint(

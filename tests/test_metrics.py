@@ -177,7 +177,7 @@ def test_multistep_error_of_a_no_change_model_equals_the_baseline():
         for p in model.module.parameters():
             p.zero_()  # zero deltas: the model predicts "no change"
     errors = multistep_prediction_error(model, data, horizon=10)
-    assert errors["windows"] == 2
-    for key in ("state MSE", "obj pos", "agent pos"):
-        assert errors[key] == pytest.approx(errors[f"no-change {key}"], rel=1e-5)
-    assert errors["no-change agent pos"] > 0
+    assert errors.windows == 2
+    for part in ("agent", "objects", "all"):
+        assert errors.cumulative[part] == pytest.approx(errors.baseline_cumulative[part], rel=1e-5)
+    assert errors.baseline_cumulative["agent"] > 0

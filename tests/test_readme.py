@@ -17,7 +17,7 @@ README = ROOT / "README.md"
 QUICK = re.findall(r"^(python recipes/\w+\.py [^#\n]*?)\s+# quick$", README.read_text(), flags=re.M)
 COMMANDS = [
     (match[1], " ".join(match[2].split()))
-    for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate)\.py([^`#\n]*)",
+    for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate|heatmaps|analyse|plots)\.py([^`#\n]*)",
                              README.read_text().replace("\\\n", " "))  # joins continued lines
 ]
 
@@ -71,6 +71,8 @@ def test_readme_lists_the_recipe_commands():
     assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
     assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
     assert len([c for c in COMMANDS if c[0] == "evaluate"]) >= 6
+    for recipe in ("heatmaps", "analyse", "plots"):
+        assert any(c[0] == recipe for c in COMMANDS), recipe
 
 
 @pytest.mark.slow

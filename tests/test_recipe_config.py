@@ -23,17 +23,20 @@ import configs  # noqa: E402
 ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
 _REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
-             "evaluate": configs.register_evaluate}
+             "evaluate": configs.register_evaluate, "heatmaps": configs.register_heatmaps,
+             "analyse": configs.register_analyse, "plots": configs.register_plots}
+ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
 
 
 def _compose(recipe: str, *overrides: str):
     """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
     # One recipe's groups at a time, as in its own process (cee_us's env group
     # would turn zero_shot's `env=` into a group override).
-    for group in ("env", "model", "model_preset", "task"):
+    for group in ("env", "model", "model_preset", "intrinsic_reward", "task"):
         ConfigStore.instance().repo.pop(group, None)
     _REGISTER[recipe]()
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
+    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES else "")
+    with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
         return compose(config_name=recipe, overrides=list(overrides))
 
 

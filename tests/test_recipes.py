@@ -51,7 +51,7 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
     assert (run / "checkpoints" / "model_latest.pt").is_file()
     assert (run / "checkpoints" / "model_iter_0002.pt").is_file()
     assert (run / "resume" / "state.pt").is_file()
-    assert (run / "interaction_metrics.png").stat().st_size > 1000
+    assert (run / "free_play.png").stat().st_size > 1000
     scalars = run / "logs" / "scalars"
     for name in ("rel_one_object_time", "rel_two_objects_time",
                  "rel_more_than_two_objects_time", "rel_wall_time"):
@@ -230,8 +230,8 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
 
     for i in (1, 2):
         model = load_world_model(run / "checkpoints" / f"model_iter_{i:04d}.pt")
-        reward = utils.make_disagreement_reward(
-            utils.configs.IntrinsicRewardSection(space="normalized"), model)
+        reward = utils.make_intrinsic_reward(
+            utils.configs.DisagreementSection(space="normalized"), model, env=None)
         assert state["history"][i]["weights_fingerprint"] == utils.weights_fingerprint(
             model, reward), i
     assert len({h["weights_fingerprint"] for h in state["history"]}) == 3

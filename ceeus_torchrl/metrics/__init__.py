@@ -10,14 +10,26 @@ from ceeus_torchrl.metrics.interaction import (
     construction_interaction_metrics,
     playground_interaction_metrics,
 )
-from ceeus_torchrl.metrics.prediction_error import multistep_prediction_error
+from ceeus_torchrl.metrics.prediction_error import (
+    HELDOUT_ERROR_KEYS,
+    PARTS,
+    MultistepError,
+    error_table,
+    heldout_state_error,
+    multistep_prediction_error,
+)
 from ceeus_torchrl.metrics.success import episode_score
 
 __all__ = [
+    "HELDOUT_ERROR_KEYS",
+    "PARTS",
     "DirectedRandomPolicy",
+    "MultistepError",
     "construction_interaction_metrics",
     "directed_random_episodes",
     "episode_score",
+    "error_table",
+    "heldout_state_error",
     "multistep_prediction_error",
     "playground_interaction_metrics",
 ]

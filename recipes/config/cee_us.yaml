@@ -9,6 +9,7 @@ defaults:
   - env: construction
   - model: gnn
   - model_preset: ${env}_${model}   # the paper's width and training for env x model
+  - intrinsic_reward: disagreement   # disagreement (CEE-US) | rnd (GNN/MLP + RND, one model)
   - collector: single               # single | multisync | ray (recipes/configs.py)
   - budget: paper
   # Log lines go to the console here; the recipe adds the run's cee_us.log itself once the

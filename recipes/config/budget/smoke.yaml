@@ -16,5 +16,6 @@ model:
     compile: false      # likewise
 checkpoint_every: 1
 plot_every: 1
+heatmap_bin_size: 0.5   # heatmap_every=N: coarse heatmaps
 heldout_episodes: 1
 video_steps: 10
