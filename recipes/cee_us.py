@@ -81,12 +81,13 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             raise utils.ConfigError("config value resume=latest is invalid with --multirun: "
                                     "give each job's output_dir")
-        names = (raw.env.name, raw.model.name, raw.intrinsic_reward.name)
-        found = utils.latest_run(run_dir.parent, *names)
+        reward = raw.intrinsic_reward.name
+        found = utils.latest_run(run_dir.parent, raw.env.name, raw.model.name, reward)
         if found is None:
+            which = "" if reward == "disagreement" else f" intrinsic_reward={reward}"
             raise utils.ConfigError(
-                f"resume=latest: {run_dir.parent} holds no {' '.join(names)} run with a "
-                "checkpoint")
+                f"resume=latest: {run_dir.parent} holds no {raw.env.name} {raw.model.name}"
+                f"{which} run with a checkpoint")
         utils.remove_if_empty(run_dir)
         run_dir = found
         # env=, model= and intrinsic_reward= picked the run; its own settings are kept.

@@ -87,7 +87,7 @@ def run_method(run_dir: Path) -> tuple[tuple, str]:
     saved = configs.saved_free_play_config(saved)  # older runs name no intrinsic reward
     reward = saved["intrinsic_reward"]
     key = (env, model, policy, json.dumps(reward, sort_keys=True))
-    return key, f"{configs.method_name(policy, model, reward['name'])}, {env}"
+    return key, configs.method_name(policy, model, reward["name"])
 
 
 def plots(raw: DictConfig, out_dir: Path) -> None:
@@ -105,13 +105,15 @@ def plots(raw: DictConfig, out_dir: Path) -> None:
         key, name = run_method(run_dir)
         groups[key].append((run_dir, history, source))
         names[key] = name
+    envs = sorted({k[0] for k in groups})
+    if len(envs) > 1:  # the env only where runs of several are drawn together
+        names = {key: f"{name}, {key[0]}" for key, name in names.items()}
     # Methods that share a name (they differ in the intrinsic reward's settings) name them.
     labels = {}
     for key, name in names.items():
         twins = [k for k, n in names.items() if n == name]
         labels[key] = name if len(twins) == 1 else f"{name}, reward {json.loads(key[3])}"
     histories = {labels[k]: [h for _, h, _ in runs] for k, runs in groups.items()}
-    envs = sorted({k[0] for k in groups})
     title = cfg.title or f"free play ({', '.join(envs)})"
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
     path = plot_free_play(histories, out_dir / "free_play.png", title, spread=cfg.spread)

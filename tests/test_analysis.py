@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,6 +11,7 @@ import matplotlib
 import pytest
 import torch
 from tensordict import TensorDict
+from test_evaluate import recipe  # noqa: I001  (the recipes' subprocess runner)
 from torch import nn
 
 from ceeus_torchrl.metrics import (
@@ -24,7 +23,6 @@ from ceeus_torchrl.metrics import (
 matplotlib.use("Agg")
 
 ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 
 
 class ShiftNet(nn.Module):
@@ -238,14 +236,6 @@ def test_multistep_plot(tmp_path):
 
 
 # ------------------------------------------------------------------ recipes
-def recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides],
-                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=600)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
-
-
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory) -> list[Path]:
     """A tiny PLAYGROUND free play (seconds) and a copy of it: two runs of one method."""
@@ -297,8 +287,8 @@ def test_plots_recipe_groups_the_seeds_of_a_method(tiny_runs, tmp_path):
     proc = recipe("plots.py", f"runs=[{tiny_runs[0]},{tiny_runs[1]}]", f"output_dir={out}")
     assert (out / "free_play.png").stat().st_size > 5000
     summary = json.loads((out / "free_play.json").read_text())
-    assert list(summary["methods"]) == ["CEE-US, playground"]
-    assert [r["source"] for r in summary["methods"]["CEE-US, playground"]] == ["resume"] * 2
+    assert list(summary["methods"]) == ["CEE-US"]  # one env: named in the title only
+    assert [r["source"] for r in summary["methods"]["CEE-US"]] == ["resume"] * 2
     assert "2 run(s)" in proc.stdout
 
 

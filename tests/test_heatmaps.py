@@ -222,26 +222,9 @@ def test_compiled_heatmap_equals_the_eager_one(playground):
     """compile=True pads the last chunk to the others' size; the values stay those of eager code."""
     env, state = playground
     model = GNNEnsemble.preset("playground", hidden=8, ensemble_size=3)
+    # 8 x 8 cells x 8 actions = 512 pairs: chunks of 24 leave a partial last one (8 pairs).
     eager = disagreement_heatmap(model, state, env=env, bin_size=0.5, chunk_size=24)
     compiled = disagreement_heatmap(model, state, env=env, bin_size=0.5, chunk_size=24, compile=True)
-    assert 64 * 8 % 24  # the last chunk is a partial one
+    assert eager.values.shape == (8, 8)
     np.testing.assert_allclose(compiled.values, eager.values, rtol=1e-5)
 
-
-@pytest.mark.slow
-def test_free_play_writes_heatmaps_at_its_interval_and_plays_the_same(tmp_path):
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_long_runs import assert_same_run, run_in_process
-
-    plain, mapped = tmp_path / "plain", tmp_path / "mapped"
-    assert run_in_process(plain) is None
-    assert run_in_process(mapped, "heatmap_every=2") is None  # 3 iterations: after 2 and 3
-    assert sorted(p.name for p in (mapped / "heatmaps").iterdir()) == [
-        "heatmap_iter_0002.json", "heatmap_iter_0002.png",
-        "heatmap_iter_0003.json", "heatmap_iter_0003.png"]
-    summary = json.loads((mapped / "heatmaps" / "heatmap_iter_0002.json").read_text())
-    assert summary["bin_size"] == 0.5  # budget=smoke's heatmap_bin_size
-    assert_same_run(plain, mapped)  # the heatmaps touch none of the run's generators
-    # A model without an ensemble has no disagreement to map: refused at start-up.
-    with pytest.raises(SystemExit, match="heatmap_every needs an ensemble"):
-        run_in_process(tmp_path / "rnd", "intrinsic_reward=rnd", "heatmap_every=1")

@@ -184,6 +184,26 @@ def test_resume_latest_finds_the_newest_run_of_the_env_and_model(tmp_path):
     assert final_state(newer)[0]["iteration"] == 2 and final_state(older)[0]["iteration"] == 1
     with pytest.raises(SystemExit, match="holds no construction gnn run"):
         run_in_process(tmp_path / "runs" / "x", "env=construction", "resume=latest")
+    # The intrinsic reward selects too: no RND run is there, only CEE-US ones.
+    with pytest.raises(SystemExit, match="holds no playground gnn intrinsic_reward=rnd run"):
+        run_in_process(tmp_path / "runs" / "y", "intrinsic_reward=rnd", "resume=latest")
+
+
+@pytest.mark.slow
+def test_free_play_writes_heatmaps_at_its_interval_and_plays_the_same(uninterrupted, tmp_path):
+    import json
+
+    run_dir = tmp_path / "run"
+    assert run_in_process(run_dir, "heatmap_every=2") is None  # 3 iterations: after 2 and 3
+    assert sorted(p.name for p in (run_dir / "heatmaps").iterdir()) == [
+        "heatmap_iter_0002.json", "heatmap_iter_0002.png",
+        "heatmap_iter_0003.json", "heatmap_iter_0003.png"]
+    summary = json.loads((run_dir / "heatmaps" / "heatmap_iter_0002.json").read_text())
+    assert summary["bin_size"] == 0.5  # budget=smoke's heatmap_bin_size
+    assert_same_run(uninterrupted, run_dir)  # the heatmaps touch none of the run's generators
+    # A model without an ensemble has no disagreement to map: refused at start-up.
+    with pytest.raises(SystemExit, match="heatmap_every needs an ensemble"):
+        run_in_process(tmp_path / "rnd", "intrinsic_reward=rnd", "heatmap_every=1")
 
 
 @pytest.mark.slow

@@ -37,7 +37,9 @@ members, width 64) 75-125 us per evaluation on one thread of this project's
 (slow, shared) CPU, so 100-160 s (measured 160 s with other jobs on the
 machine; 4 cm bins: 6.5 s). A CONSTRUCTION heatmap at the default 2 cm is
 1,600 cells x 100 actions = 160,000 evaluations of the width-128 GNN: 33 s
-(4 cm: 7 s; the paper's 5 mm: 16x the 2 cm time).
+(4 cm: 7 s; the paper's 5 mm: 16x the 2 cm time). ``compile=True`` compiles
+the chunk's evaluation (every chunk the same size): about 1.8x faster after a
+compile of 10-30 s, so the paper's PLAYGROUND grid takes about a minute.
 """
 
 from __future__ import annotations

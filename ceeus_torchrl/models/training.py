@@ -106,6 +106,31 @@ class Transitions:
         return TensorDict(entries, batch_size=self.agent.shape[:-1])
 
 
+def transitions_tensordict(data: ReplayBuffer | TensorDictBase, what: str) -> TensorDictBase:
+    """All transitions of a replay buffer (its storage, in order) or a TensorDict.
+
+    Args:
+        data: a TorchRL replay buffer, or a TensorDict of transitions with at
+            least one batch dim.
+        what: who reads them, for the error messages.
+
+    Raises:
+        ValueError: for an empty buffer or an unbatched TensorDict.
+        TypeError: for anything else.
+    """
+    if isinstance(data, ReplayBuffer):
+        if len(data) == 0:
+            raise ValueError(f"{what}: the replay buffer is empty")
+        td = data[:]
+    elif isinstance(data, TensorDictBase):
+        td = data
+    else:
+        raise TypeError(f"{what}: expected a ReplayBuffer or a TensorDict, got {type(data).__name__}")
+    if td.batch_dims == 0:
+        raise ValueError(f"{what}: the transitions need at least one batch dim")
+    return td
+
+
 def read_transitions(
     data: ReplayBuffer | TensorDictBase,
     *,
@@ -123,19 +148,7 @@ def read_transitions(
     Returns:
         The flattened :class:`Transitions`.
     """
-    if isinstance(data, ReplayBuffer):
-        if len(data) == 0:
-            raise ValueError("the replay buffer is empty")
-        td = data[:]
-    elif isinstance(data, TensorDictBase):
-        td = data
-    else:
-        raise TypeError(
-            f"expected a ReplayBuffer or a TensorDict, got {type(data).__name__}"
-        )
-    nb = td.batch_dims
-    if nb == 0:
-        raise ValueError("the transitions need at least one batch dim")
+    td = transitions_tensordict(data, "read_transitions")
 
     def flat(key, trailing: int) -> torch.Tensor:
         value = _transition_entry(td, key, "read_transitions", "the collector layout (root "

@@ -8,8 +8,7 @@ next state. The module is trained on all free-play data after the world model
 in every iteration (:class:`RNDTrainer`), so familiar states earn a small
 bonus and new ones a large bonus.
 
-The defaults are the original code's (``mpc_torch_rnd.py`` and
-``curious-rnd-i-cem.yaml``): predictor and target with 1 hidden layer of 256
+The defaults are the original code's (docs/deviations.md D44): predictor and target with 1 hidden layer of 256
 ReLU units and a 128-d output, orthogonal weights (gain 1) and zero biases;
 inputs normalised with running mean/std and clipped to ±5; Adam, learning rate
 1e-4, batch 256, 10 epochs per fit over all transitions, the last short batch
@@ -54,6 +53,8 @@ from torchrl.envs.transforms.rnd import RunningMeanStd
 from torchrl.objectives import RNDLoss
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
+from ceeus_torchrl.models.loss import _transition_entry
+from ceeus_torchrl.models.training import transitions_tensordict
 
 __all__ = ["RNDFitResult", "RNDReward", "RNDTrainer"]
 
@@ -429,26 +430,12 @@ class RNDTrainer:
 
     def _read(self, data: ReplayBuffer | TensorDictBase) -> torch.Tensor:
         """All next states of ``data`` as flat fp32 states ``[T, D]`` on the module's device."""
-        if isinstance(data, ReplayBuffer):
-            if len(data) == 0:
-                raise ValueError("RNDTrainer.fit: the replay buffer is empty")
-            td = data[:]
-        elif isinstance(data, TensorDictBase):
-            td = data
-        else:
-            raise TypeError(
-                f"RNDTrainer.fit: expected a ReplayBuffer or a TensorDict, got {type(data).__name__}"
-            )
-        if td.batch_dims == 0:
-            raise ValueError("RNDTrainer.fit: the transitions need at least one batch dim")
+        td = transitions_tensordict(data, "RNDTrainer.fit")
+        expected = ("the collector layout (('next', 'agent', 'observation'), "
+                    "('next', 'objects', 'observation'))")
         parts = []
         for key, trailing in ((("next", *AGENT_OBS), 1), (("next", *OBJECTS_OBS), 2)):
-            value = td.get(key, None)
-            if value is None:
-                raise KeyError(
-                    f"RNDTrainer.fit: the transitions lack {key!r}; expected the collector "
-                    "layout (('next', 'agent', 'observation'), ('next', 'objects', 'observation'))"
-                )
+            value = _transition_entry(td, key, "RNDTrainer.fit", expected)
             parts.append(value.reshape(-1, *value.shape[value.dim() - trailing :]))
         flat = self.rnd.flat_state(*parts)
         return flat.to(self.device)
