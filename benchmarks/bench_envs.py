@@ -47,8 +47,18 @@ def _rate(fn: Callable[[], None], steps: int, repeats: int) -> float:
     return steps / best
 
 
-def bench_mujoco_env(env, steps: int, repeats: int) -> dict[str, float]:
-    """Steps/s of one ``ObjectCentricMujocoEnv`` in the four modes of the module doc."""
+def bench_mujoco_env(
+    env, steps: int, repeats: int, raw_ctrl: Callable[[np.ndarray], np.ndarray] | None = None
+) -> dict[str, float]:
+    """Steps/s of one ``ObjectCentricMujocoEnv`` in the four modes of the module doc.
+
+    ``raw_ctrl`` maps an action to the ``ctrl`` vector of the ``raw mj_step``
+    mode (default: the action's first ``nu`` entries).
+    """
+    if raw_ctrl is None:
+        def raw_ctrl(a: np.ndarray) -> np.ndarray:
+            return a[: env.model.nu]  # CONSTRUCTION: fingers only, mocap held
+
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1.0, 1.0, size=(steps, env.action_dim))
     actions_t = torch.as_tensor(actions, dtype=torch.float32)
@@ -59,7 +69,7 @@ def bench_mujoco_env(env, steps: int, repeats: int) -> dict[str, float]:
         env.set_seed(0)  # same initial layout (and contacts) in every mode
         env.reset()
         for a in actions:
-            data.ctrl[:] = a[: model.nu]  # CONSTRUCTION: fingers only, mocap held
+            data.ctrl[:] = raw_ctrl(a)
             mujoco.mj_step(model, data, nstep=n_substeps)
 
     def hooks() -> None:
@@ -143,9 +153,32 @@ def bench_construction(steps: int, repeats: int) -> dict[str, float]:
     return results
 
 
+def bench_robodesk(steps: int, repeats: int) -> dict[str, float]:
+    """ROBODESK (Franka at the desk, eight entities), free play and a task.
+
+    In the ``raw mj_step`` mode only the finger controls are written (the
+    mocap stays put, the arm's controls at 0); the other modes run the 8-D action.
+    """
+    from ceeus_torchrl.envs import RoboDeskEnv
+
+    def fingers(a: np.ndarray) -> np.ndarray:
+        ctrl = np.zeros(9)
+        ctrl[7:9] = np.clip(a[7], 0.0, 0.04)
+        return ctrl
+
+    results = {}
+    for label, task in (("free_play", "free_play"), ("open_drawer", "open_drawer")):
+        env = RoboDeskEnv(task=task, seed=0, max_episode_steps=steps + 1)
+        for mode, rate in bench_mujoco_env(env, steps, repeats, raw_ctrl=fingers).items():
+            results[f"{label} | {mode}"] = rate
+        env.close()
+    return results
+
+
 BENCHMARKS: dict[str, Callable[[int, int], dict[str, float]]] = {
     "playground": bench_playground,
     "construction": bench_construction,
+    "robodesk": bench_robodesk,
 }
 """Benchmark functions by env name; each returns ``{label | mode: steps/s}``."""
 

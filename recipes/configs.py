@@ -27,6 +27,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
+from ceeus_torchrl.analysis.heatmaps import HEATMAP_ENVS
 from ceeus_torchrl.envs.construction import MAX_BLOCKS
 from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
 from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble, training_preset
@@ -38,6 +39,7 @@ from ceeus_torchrl.rewards import RNDReward, RNDTrainer
 from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
 from ceeus_torchrl.tasks import Task, get_task, task_names
 from ceeus_torchrl.tasks.base import FreePlayTask
+from ceeus_torchrl.tasks.desk import NUM_ENTITIES
 
 
 def _require(section: object, ok: bool, name: str, expected: str) -> None:
@@ -131,8 +133,17 @@ class ConstructionSection(EnvSection):
         return {"num_blocks": self.num_blocks}
 
 
+@dataclass
+class RoboDeskSection(EnvSection):
+    """ROBODESK has one fixed scene (eight entities): no object arguments."""
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {}
+
+
 ENV_SECTIONS: dict[str, type[EnvSection]] = {
     "playground": PlaygroundSection, "construction": ConstructionSection,
+    "robodesk": RoboDeskSection,
 }
 
 
@@ -398,6 +409,11 @@ class FreePlayConfig(RecipeConfig):
         _at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
         if self.heatmap_bin_size is not None:
             _require(self, self.heatmap_bin_size > 0, "heatmap_bin_size", "> 0 (metres) or null")
+        if self.heatmap_every and self.env.name not in HEATMAP_ENVS:
+            raise ValueError(
+                f"FreePlayConfig.heatmap_every: heatmaps exist for "
+                f"{' and '.join(HEATMAP_ENVS)} only (a grid of agent positions), "
+                f"not env={self.env.name}; leave heatmap_every=0")
         if self.heatmap_every and self.model.ensemble_size < 2:
             raise ValueError(
                 f"FreePlayConfig.heatmap_every needs an ensemble (the heatmaps show its "
@@ -464,8 +480,9 @@ class ZeroShotConfig(RecipeConfig):
         super().__post_init__()
         _require(self, self.env == self.task.env, "env",
                  f"{self.task.env!r}, the env of task={self.task.name}")
-        limit = object_limit(self.env)
-        _require(self, 1 <= self.num_objects <= limit, "num_objects", f"in 1..{limit}")
+        low, high = object_range(self.env)
+        _require(self, low <= self.num_objects <= high, "num_objects",
+                 f"in {low}..{high}" if low < high else f"{low} in {self.env}")
         _at_least(self, 1, "episodes")
 
     def task_spec(self) -> TaskSpec:
@@ -474,9 +491,12 @@ class ZeroShotConfig(RecipeConfig):
                         self.task.reward_form, self.task.success_form)
 
 
-def object_limit(env: str) -> int:
-    """The most objects (PLAYGROUND) or blocks (CONSTRUCTION) an env holds."""
-    return MAX_OBJECTS if env == "playground" else MAX_BLOCKS
+def object_range(env: str) -> tuple[int, int]:
+    """The fewest and most objects (PLAYGROUND), blocks (CONSTRUCTION) or entities
+    (ROBODESK: always eight) an env holds."""
+    if env == "robodesk":
+        return NUM_ENTITIES, NUM_ENTITIES
+    return 1, MAX_OBJECTS if env == "playground" else MAX_BLOCKS
 
 
 @dataclass(frozen=True)
@@ -491,9 +511,17 @@ class TaskSpec:
 
     def env_kwargs(self) -> dict[str, Any]:
         """The env constructor's object, reward and success arguments."""
-        objects = ({"objects": get_task(self.env, self.task).object_types(self.num_objects)}
-                   if self.env == "playground" else {"num_blocks": self.num_objects})
-        return {**objects, "reward_form": self.reward_form, "success_form": self.success_form}
+        return {**object_kwargs(self.env, self.task, self.num_objects),
+                "reward_form": self.reward_form, "success_form": self.success_form}
+
+
+def object_kwargs(env: str, task: str, num_objects: int) -> dict[str, Any]:
+    """The env constructor's object argument for ``num_objects`` objects of ``task``."""
+    if env == "playground":
+        return {"objects": get_task(env, task).object_types(num_objects)}
+    if env == "construction":
+        return {"num_blocks": num_objects}
+    return {}  # ROBODESK: one fixed scene
 
 
 def _optional_fields(config: type) -> list[tuple[str, Any, Any]]:
@@ -842,7 +870,7 @@ def register_free_play() -> None:
     for env, section in ENV_SECTIONS.items():
         task: FreePlayTask = get_task(env, "free_play")
         n = task.num_objects
-        objects = {"objects": task.object_types(n)} if env == "playground" else {"num_blocks": n}
+        objects = object_kwargs(env, "free_play", n)
         cs.store(group="env", name=env, package="_global_", node={
             "env": _node(section, name=env, episode_length=task.episode_length(n),
                          episodes_per_iteration=task.episodes_per_iteration,

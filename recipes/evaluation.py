@@ -219,9 +219,9 @@ def parse_task(env: str, text: str, forms: str) -> TaskSpec:
     if count and not count.isdigit():
         raise ValueError(f"tasks entry {text!r}: the object count after ':' must be a number")
     n = int(count) if count else task.num_objects
-    if not 1 <= n <= configs.object_limit(env):
-        raise ValueError(f"tasks entry {text!r}: the object count must be in "
-                         f"1..{configs.object_limit(env)}")
+    low, high = configs.object_range(env)
+    if not low <= n <= high:
+        raise ValueError(f"tasks entry {text!r}: the object count must be in {low}..{high}")
     published = forms == "published"
     return TaskSpec(env, name, n,
                     task.published_reward_form if published else "paper",

@@ -158,14 +158,13 @@ def make_env(env: str, task: str, *, device: torch.device, seed: int, max_episod
     """The real env ``env`` for ``task``, with ``InitTracker`` for the planner.
 
     ``env_kwargs``: the env's own arguments (``objects=`` or ``num_blocks=``,
-    ``reward_form=``, ...).
+    ``reward_form=``, ...; ROBODESK has no object argument).
     """
     from torchrl.envs import InitTracker, TransformedEnv
 
-    from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
+    from ceeus_torchrl.envs import ENV_CLASSES
 
-    env_class = {"playground": PlaygroundEnv, "construction": ConstructionEnv}[env]
-    base = env_class(task=task, seed=seed, max_episode_steps=max_episode_steps, device=device,
+    base = ENV_CLASSES[env](task=task, seed=seed, max_episode_steps=max_episode_steps, device=device,
                      **env_kwargs)
     return TransformedEnv(base, InitTracker())
 

@@ -143,6 +143,32 @@ def test_free_play_and_zero_shot_construction(tmp_path: Path):
     assert proc.returncode != 0 and "trained in 'construction'" in proc.stderr
 
 
+@pytest.mark.slow
+def test_free_play_and_zero_shot_robodesk(tmp_path: Path):
+    run = tmp_path / "run"
+    free_play(run, "robodesk", "env.episode_length=6")
+    scalars = run / "logs" / "scalars" / "interaction"
+    for kind in ("drawer", "slide", "button", "ball", "upright_block", "flat_block"):
+        assert len((scalars / f"rel_{kind}_time.csv").read_text().splitlines()) == 2
+    state = load_state(run / "resume" / "state.pt")
+    assert state["iteration"] == 2 and state["config"]["planner"]["num_elites"] == 4  # smoke
+    # The zero-shot tasks on the free-play model (the eight entities are fixed).
+    for task in ("open_drawer", "open_slide", "push_green", "flat_block_off_table"):
+        out = tmp_path / task
+        run_recipe("zero_shot.py", f"task={task}", f"checkpoint={run}", "episodes=1",
+                   "task.episode_length=2", "planner.planning_horizon=3",
+                   "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
+                   f"output_dir={out}")
+        result = json.loads((out / "results.json").read_text())
+        assert (result["task"], result["num_objects"], result["episodes"]) == (task, 8, 1)
+    proc = run_recipe("zero_shot.py", "task=open_drawer", f"checkpoint={run}", "num_objects=4",
+                      f"output_dir={tmp_path / 'bad'}", check=False)
+    assert proc.returncode != 0 and "num_objects" in proc.stderr and "8 in robodesk" in proc.stderr
+    proc = run_recipe("cee_us.py", "env=robodesk", "heatmap_every=1",
+                      f"output_dir={tmp_path / 'bad2'}", check=False)
+    assert proc.returncode != 0 and "heatmaps exist for playground and construction" in proc.stderr
+
+
 def kill_after_first_checkpoint(run_dir: Path, *overrides: str,
                                 sig: signal.Signals = signal.SIGKILL) -> dict:
     """Start a free-play run, send ``sig`` to its process group once its first checkpoint

@@ -71,6 +71,7 @@ __all__ = [
     "CONSTRUCTION_BIN",
     "CONSTRUCTION_SIDE",
     "DEFAULT_CHUNK_SIZE",
+    "HEATMAP_ENVS",
     "PLAYGROUND_ACTIONS",
     "PLAYGROUND_BIN_FRACTION",
     "Heatmap",
@@ -104,6 +105,8 @@ the cache); memory stays a few MB."""
 Velocity = Literal["zero", "recorded"]
 Reduction = Literal["mean", "max"]
 
+HEATMAP_ENVS: tuple[str, ...] = ("playground", "construction")
+"""The envs with heatmaps: those with a grid of hypothetical agent positions."""
 # Where each env's agent state holds its position and velocities (envs' docs).
 _AGENT_VELOCITY = {"playground": slice(2, 4), "construction": slice(5, 10)}
 
@@ -207,7 +210,8 @@ def _env_name(env: Any) -> str:
         return "playground"
     if isinstance(base, ConstructionEnv):
         return "construction"
-    raise TypeError(f"heatmaps need a PlaygroundEnv or ConstructionEnv, got {type(base).__name__}")
+    raise TypeError(f"heatmaps need a PlaygroundEnv or ConstructionEnv (a grid of agent "
+                    f"positions), got {type(base).__name__}")
 
 
 def make_heatmap_env(env: str, *, seed: int = 0, **env_kwargs: Any) -> Any:
@@ -230,7 +234,7 @@ def make_heatmap_env(env: str, *, seed: int = 0, **env_kwargs: Any) -> Any:
 
     classes = {"playground": PlaygroundEnv, "construction": ConstructionEnv}
     if env not in classes:
-        raise ValueError(f"unknown env {env!r}; heatmaps know {sorted(classes)}")
+        raise ValueError(f"heatmaps exist for {' and '.join(HEATMAP_ENVS)} only, not {env!r}")
     return classes[env](task="free_play", seed=seed, **env_kwargs)
 
 

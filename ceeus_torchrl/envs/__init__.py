@@ -8,10 +8,18 @@ from ceeus_torchrl.envs.model_based import (
     ObjectCentricModelEnv,
 )
 from ceeus_torchrl.envs.playground import PlaygroundEnv
+from ceeus_torchrl.envs.robodesk import RoboDeskEnv
+
+ENV_CLASSES: dict[str, type] = {
+    "playground": PlaygroundEnv, "construction": ConstructionEnv, "robodesk": RoboDeskEnv,
+}
+"""The real env class of each env name of the task registry."""
 
 __all__: list[str] = [
+    "ENV_CLASSES",
     "REWARD_PER_MEMBER",
     "ConstructionEnv",
     "ObjectCentricModelEnv",
     "PlaygroundEnv",
+    "RoboDeskEnv",
 ]

@@ -5,10 +5,12 @@ from __future__ import annotations
 from ceeus_torchrl.metrics.eval_data import (
     DirectedRandomPolicy,
     directed_random_episodes,
+    uniform_random_episodes,
 )
 from ceeus_torchrl.metrics.interaction import (
     construction_interaction_metrics,
     playground_interaction_metrics,
+    robodesk_interaction_metrics,
 )
 from ceeus_torchrl.metrics.prediction_error import (
     HELDOUT_ERROR_KEYS,
@@ -32,4 +34,6 @@ __all__ = [
     "heldout_state_error",
     "multistep_prediction_error",
     "playground_interaction_metrics",
+    "robodesk_interaction_metrics",
+    "uniform_random_episodes",
 ]

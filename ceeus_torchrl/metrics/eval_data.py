@@ -8,9 +8,11 @@ under uniform random actions.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
 from ceeus_torchrl.envs.playground import PlaygroundEnv
@@ -122,4 +124,27 @@ def directed_random_episodes(episodes: int, seed: int, **env_kwargs) -> TensorDi
     return torch.stack(out)
 
 
-__all__ = ["DirectedRandomPolicy", "directed_random_episodes"]
+
+
+def uniform_random_episodes(env: Any, episodes: int, seed: int) -> TensorDictBase:
+    """``episodes`` full episodes of ``env`` under uniform random actions, batch ``[episodes, T]``.
+
+    The actions come from a generator seeded with ``seed``, so the set is the
+    same on every call with the same env seed.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        a = torch.rand(env.action_spec.shape, generator=generator)
+        return td.set("action", low + (high - low) * a)
+
+    return torch.stack(
+        [
+            env.rollout(env.max_episode_steps, policy, break_when_any_done=False)
+            for _ in range(episodes)
+        ]
+    )
+
+
+__all__ = ["DirectedRandomPolicy", "directed_random_episodes", "uniform_random_episodes"]

@@ -20,6 +20,7 @@ CONSTRUCTION_MOVE_THRESHOLD = 3e-3
 CONSTRUCTION_AIR_THRESHOLD = 0.02
 CONSTRUCTION_FLIP_ANGLE = math.radians(45.0)
 CONSTRUCTION_FLIP_ANGVEL = 1e-2
+ROBODESK_MOVE_THRESHOLD = 1e-3
 PLAYGROUND_WALL_POSITION = 1.8
 PLAYGROUND_WALL_TOLERANCE = 0.05
 
@@ -133,4 +134,53 @@ def construction_interaction_metrics(
     }
 
 
-__all__ = ["construction_interaction_metrics", "playground_interaction_metrics"]
+def robodesk_interaction_metrics(transitions: TensorDictBase) -> dict[str, float]:
+    """Interaction metrics of ROBODESK free play: which kinds of entity the arm moves.
+
+    For each entity type (drawer, slide, button, ball, upright block, flat
+    block) the share of steps in which one of its entities moved: its position
+    changed by more than 1 mm in the step; a button counts while it is pressed
+    down past RoboDesk's light threshold (its travel is only 5 mm). Plus the
+    share of steps in which any entity moved.
+
+    Args:
+        transitions: TorchRL transitions with ``("objects", "observation")`` and
+            ``("next", "objects", "observation")`` in the layout of
+            :mod:`ceeus_torchrl.tasks.desk`.
+
+    Returns:
+        ``rel_<type>_time`` for each type, and ``rel_any_entity_time``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from ceeus_torchrl.tasks import desk
+        >>> obj = torch.zeros(4, 8, 13); obj[..., 2] = desk.BUTTON_REST_Z
+        >>> nxt = obj.clone(); nxt[0, desk.DRAWER, 1] -= 0.01
+        >>> nxt[1, desk.GREEN_BUTTON, 2] -= 0.005
+        >>> m = robodesk_interaction_metrics(TensorDict(
+        ...     {("objects", "observation"): obj, ("next", "objects", "observation"): nxt}, [4]))
+        >>> m["rel_drawer_time"], m["rel_button_time"], m["rel_any_entity_time"]
+        (0.25, 0.25, 0.5)
+    """
+    from ceeus_torchrl.tasks import desk
+
+    objects = _flat(transitions, OBJECTS_OBS)
+    next_objects = _flat(transitions, ("next", *OBJECTS_OBS))
+    moved = ((next_objects - objects)[..., desk.POS].abs() > ROBODESK_MOVE_THRESHOLD).any(-1)
+    buttons = list(desk.BUTTONS.values())
+    pressed = (next_objects[..., buttons, 2] - desk.BUTTON_REST_Z) < desk.BUTTON_PRESSED
+    moved[..., buttons] = pressed
+    out = {}
+    for kind in desk.ENTITY_TYPES:
+        rows = [i for i, name in enumerate(desk.ENTITIES) if desk.ENTITY_TYPE_OF[name] == kind]
+        out[f"rel_{kind}_time"] = _fraction(moved[..., rows].any(-1))
+    out["rel_any_entity_time"] = _fraction(moved.any(-1))
+    return out
+
+
+__all__ = [
+    "construction_interaction_metrics",
+    "playground_interaction_metrics",
+    "robodesk_interaction_metrics",
+]

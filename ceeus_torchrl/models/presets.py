@@ -25,8 +25,9 @@ ENV_DIMS: dict[str, dict[str, int]] = {
         "static_dim": 0,
         "action_dim": 4,
     },
+    "robodesk": {"agent_dim": 24, "object_dim": 13, "static_dim": 6, "action_dim": 8},
 }
-"""State/action sizes of the two environments (the README's "Conventions" keys table)."""
+"""State/action sizes of the environments (the README's "Conventions" keys table)."""
 
 MODEL_KINDS = ("gnn", "mlp")
 """The model kinds with presets: the GNN ensemble and the unstructured MLP baseline."""
@@ -105,6 +106,16 @@ _PRESETS = MappingProxyType(
             hidden=256, lr=1e-4, weight_decay=5e-5, batch_size=256, epochs=50,
             normalizer_mode="full_buffer",
         ),
+        # ROBODESK: the original's GNN width 256; the training settings are
+        # CONSTRUCTION's, as no table gives them (docs/deviations.md D48).
+        ("gnn", "robodesk"): TrainingPreset(
+            hidden=256, lr=1e-5, weight_decay=1e-3, batch_size=125, epochs=25,
+            normalizer_mode="full_buffer",
+        ),
+        ("mlp", "robodesk"): TrainingPreset(
+            hidden=256, lr=1e-4, weight_decay=5e-5, batch_size=256, epochs=50,
+            normalizer_mode="full_buffer",
+        ),
     }
 )
 
@@ -113,7 +124,7 @@ def training_preset(env: str, model: str = "gnn") -> TrainingPreset:
     """The paper's settings of model kind ``model`` on ``env``.
 
     Args:
-        env: ``"playground"`` or ``"construction"``.
+        env: ``"playground"``, ``"construction"`` or ``"robodesk"``.
         model: ``"gnn"`` (CEE-US) or ``"mlp"`` (the unstructured baseline).
 
     Returns:

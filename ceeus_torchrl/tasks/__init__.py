@@ -1,7 +1,9 @@
 """The task registry: one file per task, each declaring everything that defines it.
 
 PLAYGROUND: ``free_play``, ``push``. CONSTRUCTION: ``free_play``, ``stack``,
-``multitower``, ``pick_and_place``, ``throw``, ``flip``. Envs, the task-reward
+``multitower``, ``pick_and_place``, ``throw``, ``flip``. ROBODESK:
+``free_play``, ``open_drawer``, ``open_slide``, ``push_green``,
+``flat_block_off_table``. Envs, the task-reward
 module, metrics and recipes all read from here. Every module of this package
 is imported here, so a task file dropped into it is registered (and offered
 by the recipes); a task defined elsewhere is registered when its module is
@@ -28,7 +30,7 @@ from ceeus_torchrl.tasks.base import (
 
 # Importing a task file registers its task.
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-    if _module not in ("base", "blocks"):
+    if _module not in ("base", "blocks", "desk"):
         importlib.import_module(f"{__name__}.{_module}")
 
 __all__ = ["Task", "get_task", "register_task", "task_names", "unregister_task"]

@@ -42,7 +42,7 @@ EpisodeScoring = Literal["final", "sustained", "max"]
 """How an episode is scored (see :func:`ceeus_torchrl.metrics.episode_score`)."""
 SCORINGS: tuple[str, ...] = ("final", "sustained", "max")
 
-ENVS: tuple[str, ...] = ("playground", "construction")
+ENVS: tuple[str, ...] = ("playground", "construction", "robodesk")
 
 
 class Task:
@@ -50,7 +50,7 @@ class Task:
 
     Attributes:
         name: the task's name, unique within its env (``"stack"``).
-        env: ``"playground"`` or ``"construction"``.
+        env: ``"playground"``, ``"construction"`` or ``"robodesk"``.
         num_objects: the paper's object count for the task.
         episode_steps: the episode length (see :meth:`episode_length`).
         goal_dim: size of the per-object goal, 0 for none (free play).

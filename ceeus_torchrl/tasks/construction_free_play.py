@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 
 from ceeus_torchrl.tasks.base import FreePlayTask, register_task
@@ -44,20 +43,9 @@ class ConstructionFreePlay(FreePlayTask):
     def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
         """A fixed model-test set of uniform random actions (the original ships none, docs/deviations.md D31)."""
         from ceeus_torchrl.envs import ConstructionEnv
+        from ceeus_torchrl.metrics import uniform_random_episodes
 
         env = ConstructionEnv(task="free_play", seed=seed, **env_kwargs)
-        generator = torch.Generator().manual_seed(seed)
-        low, high = env.action_spec.space.low, env.action_spec.space.high
-
-        def policy(td: TensorDictBase) -> TensorDictBase:
-            a = torch.rand(env.action_spec.shape, generator=generator)
-            return td.set("action", low + (high - low) * a)
-
-        data = torch.stack(
-            [
-                env.rollout(env.max_episode_steps, policy, break_when_any_done=False)
-                for _ in range(episodes)
-            ]
-        )
+        data = uniform_random_episodes(env, episodes, seed)
         env.close()
         return data
