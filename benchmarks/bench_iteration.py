@@ -3,7 +3,8 @@
 An iteration collects 2000 real steps and then trains the ensemble on all data
 so far with the library's training preset (``training_preset(env, "gnn")``),
 so iteration k (0-based) takes ``epochs * ceil(2000 (k + 1) / batch_size)``
-gradient steps per member; PLAYGROUND runs 250 iterations, CONSTRUCTION 300.
+gradient steps per member; PLAYGROUND runs 250 iterations, CONSTRUCTION and
+ROBODESK 300 (each free-play task's own count).
 This script measures, in one process,
 
 * planning: one iCEM call through the GNN ensemble (compiled imagined step)
@@ -26,6 +27,7 @@ configuration, part by part, and their ratio.
     python benchmarks/bench_iteration.py --env construction --num-envs 10 --calls 6
     python benchmarks/bench_iteration.py --env playground --workers 2 --train-threads 2
     python benchmarks/bench_iteration.py --env construction --device cuda --num-envs 10
+    python benchmarks/bench_iteration.py --env robodesk --num-envs 1 --calls 3
 """
 
 from __future__ import annotations
@@ -45,14 +47,18 @@ from tensordict import TensorDictBase
 from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.modules import WorldModelWrapper
 
-from ceeus_torchrl.envs import ConstructionEnv, ObjectCentricModelEnv, PlaygroundEnv
+from ceeus_torchrl.envs import ENV_CLASSES, ObjectCentricModelEnv
 from ceeus_torchrl.models import EnsembleTrainer, GNNEnsemble, training_preset
 from ceeus_torchrl.planners import ICEMPlanner
 from ceeus_torchrl.rewards import EnsembleDisagreementReward
 from ceeus_torchrl.tasks import get_task
 
 STEPS_PER_ITERATION = 2000
-ITERATIONS = {"playground": 250, "construction": 300}
+"""Env steps of a free-play iteration: the same (10 x 200 or 20 x 100) in every env."""
+ITERATIONS = {env: get_task(env, "free_play").iterations for env in ENV_CLASSES}
+for _env in ENV_CLASSES:
+    _task = get_task(_env, "free_play")
+    assert _task.episodes_per_iteration * _task.episode_steps == STEPS_PER_ITERATION, _env
 
 
 def gradient_steps(iteration: int, epochs: int, batch: int) -> int:
@@ -69,7 +75,7 @@ def total_gradient_steps(env: str) -> int:
 
 
 def make_envs(env: str, num: int, device: torch.device) -> list[TransformedEnv]:
-    cls = PlaygroundEnv if env == "playground" else ConstructionEnv
+    cls = ENV_CLASSES[env]
     return [TransformedEnv(cls(seed=i, device=device), InitTracker()) for i in range(num)]
 
 

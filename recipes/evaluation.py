@@ -221,7 +221,8 @@ def parse_task(env: str, text: str, forms: str) -> TaskSpec:
     n = int(count) if count else task.num_objects
     low, high = configs.object_range(env)
     if not low <= n <= high:
-        raise ValueError(f"tasks entry {text!r}: the object count must be in {low}..{high}")
+        expected = f"in {low}..{high}" if low < high else f"{low} in {env}"
+        raise ValueError(f"tasks entry {text!r}: the object count must be {expected}")
     published = forms == "published"
     return TaskSpec(env, name, n,
                     task.published_reward_form if published else "paper",

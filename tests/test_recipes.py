@@ -161,6 +161,16 @@ def test_free_play_and_zero_shot_robodesk(tmp_path: Path):
                    f"output_dir={out}")
         result = json.loads((out / "results.json").read_text())
         assert (result["task"], result["num_objects"], result["episodes"]) == (task, 8, 1)
+    # ... and through the evaluation recipe; a count other than eight is refused.
+    out = tmp_path / "eval"
+    run_recipe("evaluate.py", f"runs=[{run}]", "tasks=[push_green]", "iterations=[2]",
+               "episodes=1", "episode_length=2", "planner.planning_horizon=3",
+               "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
+               f"output_dir={out}")
+    assert "push_green" in (out / "results.md").read_text()
+    proc = run_recipe("evaluate.py", f"runs=[{run}]", "tasks=[push_green:3]",
+                      f"output_dir={tmp_path / 'eval2'}", check=False)
+    assert proc.returncode != 0 and "object count must be 8 in robodesk" in proc.stderr
     proc = run_recipe("zero_shot.py", "task=open_drawer", f"checkpoint={run}", "num_objects=4",
                       f"output_dir={tmp_path / 'bad'}", check=False)
     assert proc.returncode != 0 and "num_objects" in proc.stderr and "8 in robodesk" in proc.stderr

@@ -1,0 +1,95 @@
+"""ROBODESK Flat block off table: push the flat block off the desk, leave the others.
+
+Success (RoboDesk's): the flat block's z is below 0.6 m (the desk top is at
+0.76 m) while the ball and the upright block each are within 0.01 m (3-D) of
+their positions at reset, the goal. An episode counts as solved once success
+held at some step (``scoring = "max"``).
+
+Dense reward (RoboDesk's push-off-table terms, on the state alone), with
+``z₀`` the flat block's height at reset and ``d_k`` how far the ball and the
+upright block moved:
+``R = 0.75 · clip(0.8 · (1 - z / z₀) + 0.1 · (1 - d_ball / 5) + 0.1 · (1 - d_upright / 5), 0, 1)
++ 0.25 · clip(1 - ||ee - flat block||, 0, 1)``.
+
+Episode length 250 steps (10 s): a scripted controller that reads only the
+observation (tests/test_robodesk_tasks.py) needs 42-158 steps, 71 in the median
+(it solves 92 of seeds 0-99: over to just behind the block, down, push it
+over the desk's front edge, and again when the fingers slip past it); the
+longest of the ROBODESK episodes. Planner (none published for this task):
+the original's RoboDesk controller sizes, 64 samples and 5 elites, and a
+30-step horizon (docs/deviations.md D49).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from ceeus_torchrl.tasks import desk
+from ceeus_torchrl.tasks.base import register_task
+
+__all__ = [
+    "FlatBlockOffTable",
+    "MOVEMENT_SCALE",
+    "OFF_TABLE_Z",
+    "STAY_PUT_THRESHOLD",
+    "flat_block_off_table_reward",
+    "flat_block_off_table_success",
+]
+
+OFF_TABLE_Z = 0.6
+"""The flat block is off the desk below this height (m)."""
+STAY_PUT_THRESHOLD = 0.01
+"""The ball and the upright block must stay within this distance (m) of their reset positions."""
+MOVEMENT_SCALE = 5.0
+"""Distance (m) that scales the reward's stay-put terms (RoboDesk's ``max_dist``)."""
+_OTHERS = (desk.BALL, desk.UPRIGHT_BLOCK)
+
+
+def flat_block_off_table_reward(
+    agent: torch.Tensor, objects: torch.Tensor, goal: torch.Tensor
+) -> torch.Tensor:
+    """Dense push-off-table reward ``[...]`` in [0, 1] (see the module docstring)."""
+    block = objects[..., desk.FLAT_BLOCK, desk.POS]
+    pushed = 1.0 - block[..., 2] / goal[..., desk.FLAT_BLOCK, 2]
+    stay = [1.0 - desk.moved(objects, goal, index) / MOVEMENT_SCALE for index in _OTHERS]
+    task = (0.8 * pushed + 0.1 * stay[0] + 0.1 * stay[1]).clamp(0.0, 1.0)
+    return 0.75 * task + 0.25 * desk.reach_reward(agent, block)
+
+
+def flat_block_off_table_success(objects: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """1 where the flat block is off the desk and the others stayed put, else 0 (``[...]``)."""
+    off = objects[..., desk.FLAT_BLOCK, 2] < OFF_TABLE_Z
+    for index in _OTHERS:
+        off = off & (desk.moved(objects, goal, index) < STAY_PUT_THRESHOLD)
+    return off.to(objects.dtype)
+
+
+@register_task
+class FlatBlockOffTable(desk.DeskTask):
+    """ROBODESK Flat block off table (250 steps; 64 samples, 5 elites, horizon 30).
+
+    Examples:
+        >>> import torch
+        >>> from ceeus_torchrl.tasks import desk, get_task
+        >>> task = get_task("robodesk", "flat_block_off_table")
+        >>> goal = torch.zeros(desk.NUM_ENTITIES, 3)
+        >>> goal[:, 2] = 0.8
+        >>> objects = torch.zeros(2, desk.NUM_ENTITIES, desk.ENTITY_DIM)
+        >>> objects[..., desk.POS] = goal
+        >>> objects[:, desk.FLAT_BLOCK, 2] = 0.1  # on the floor ...
+        >>> objects[1, desk.BALL, 0] = 0.02  # ... but the ball rolled 2 cm
+        >>> task.success(None, objects, goal).tolist()
+        [1.0, 0.0]
+    """
+
+    name = "flat_block_off_table"
+    episode_steps = 250
+    eval_seed = 3104
+
+    def reward(self, agent, objects, goal, *, form: str = "paper", **context: Any) -> torch.Tensor:
+        return flat_block_off_table_reward(agent, objects, goal)
+
+    def success(self, agent, objects, goal, *, form: str = "paper") -> torch.Tensor:
+        return flat_block_off_table_success(objects, goal)
