@@ -161,14 +161,15 @@ def bench_robodesk(steps: int, repeats: int) -> dict[str, float]:
     """
     from ceeus_torchrl.envs import RoboDeskEnv
 
-    def fingers(a: np.ndarray) -> np.ndarray:
-        ctrl = np.zeros(9)
-        ctrl[7:9] = np.clip(a[7], 0.0, 0.04)
-        return ctrl
-
     results = {}
     for label, task in (("free_play", "free_play"), ("open_drawer", "open_drawer")):
         env = RoboDeskEnv(task=task, seed=0, max_episode_steps=steps + 1)
+
+        def fingers(a: np.ndarray, env: RoboDeskEnv = env) -> np.ndarray:
+            ctrl = np.zeros(env.model.nu)
+            ctrl[env._finger_ctrl] = np.clip(a[7], env._grip_low, env._grip_high)
+            return ctrl
+
         for mode, rate in bench_mujoco_env(env, steps, repeats, raw_ctrl=fingers).items():
             results[f"{label} | {mode}"] = rate
         env.close()

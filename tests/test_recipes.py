@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
+from test_evaluate import (
+    recipe as evaluate,  # no num_threads: evaluate.py has worker_threads
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
@@ -152,24 +155,25 @@ def test_free_play_and_zero_shot_robodesk(tmp_path: Path):
         assert len((scalars / f"rel_{kind}_time.csv").read_text().splitlines()) == 2
     state = load_state(run / "resume" / "state.pt")
     assert state["iteration"] == 2 and state["config"]["planner"]["num_elites"] == 4  # smoke
-    # The zero-shot tasks on the free-play model (the eight entities are fixed).
-    for task in ("open_drawer", "open_slide", "push_green", "flat_block_off_table"):
-        out = tmp_path / task
-        run_recipe("zero_shot.py", f"task={task}", f"checkpoint={run}", "episodes=1",
-                   "task.episode_length=2", "planner.planning_horizon=3",
-                   "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
-                   f"output_dir={out}")
-        result = json.loads((out / "results.json").read_text())
-        assert (result["task"], result["num_objects"], result["episodes"]) == (task, 8, 1)
-    # ... and through the evaluation recipe; a count other than eight is refused.
-    out = tmp_path / "eval"
-    run_recipe("evaluate.py", f"runs=[{run}]", "tasks=[push_green]", "iterations=[2]",
-               "episodes=1", "episode_length=2", "planner.planning_horizon=3",
+    # A zero-shot task on the free-play model (the eight entities are fixed) ...
+    out = tmp_path / "zs"
+    run_recipe("zero_shot.py", "task=push_green", f"checkpoint={run}", "episodes=1",
+               "task.episode_length=2", "planner.planning_horizon=3",
                "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
                f"output_dir={out}")
-    assert "push_green" in (out / "results.md").read_text()
-    proc = run_recipe("evaluate.py", f"runs=[{run}]", "tasks=[push_green:3]",
-                      f"output_dir={tmp_path / 'eval2'}", check=False)
+    result = json.loads((out / "results.json").read_text())
+    assert (result["task"], result["num_objects"], result["episodes"]) == ("push_green", 8, 1)
+    # ... and all four through the evaluation recipe (one process); other counts are refused.
+    tasks = ("open_drawer", "open_slide", "push_green", "flat_block_off_table")
+    out = tmp_path / "eval"
+    evaluate("evaluate.py", f"runs=[{run}]", f"tasks=[{','.join(tasks)}]", "iterations=[2]",
+             "episodes=1", "episode_length=2", "planner.planning_horizon=3",
+             "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
+             f"output_dir={out}")
+    table = (out / "results.md").read_text()
+    assert all(task in table for task in tasks), table
+    proc = evaluate("evaluate.py", f"runs=[{run}]", "tasks=[push_green:3]",
+                    f"output_dir={tmp_path / 'eval2'}", check=False)
     assert proc.returncode != 0 and "object count must be 8 in robodesk" in proc.stderr
     proc = run_recipe("zero_shot.py", "task=open_drawer", f"checkpoint={run}", "num_objects=4",
                       f"output_dir={tmp_path / 'bad'}", check=False)

@@ -68,11 +68,45 @@ def test_missing_robodesk_distribution_names_the_install(monkeypatch):
 
 def test_scene_constants_are_checked_against_the_installed_scene(monkeypatch):
     monkeypatch.setattr(desk, "DRAWER_CLOSED_Y", 0.8)
-    with pytest.raises(RuntimeError, match="DRAWER_CLOSED_Y = 0.850000, not 0.8"):
+    with pytest.raises(RuntimeError, match="DRAWER_CLOSED_Y = 0.85, not 0.8 "):
+        RoboDeskEnv()
+    monkeypatch.undo()
+    monkeypatch.setattr(robodesk_module.mujoco.MjSpec, "compile", _flip_drawer_axis)
+    with pytest.raises(RuntimeError, match=r"the axis of drawer_joint = \[0.0, -1.0, 0.0\]"):
         RoboDeskEnv()
 
 
+_compile = mujoco.MjSpec.compile
+
+
+def _flip_drawer_axis(spec):
+    model = _compile(spec)
+    model.jnt_axis[model.joint("drawer_joint").id] = (0, -1, 0)
+    return model
+
+
 def test_the_observation_matches_the_simulator(env):
+    td = env.reset()
+    for _ in range(3):  # moving, so that the velocities are not all zero
+        td = _step(env, td, [0.5, -1, 0.3, 0, 0, 0, 0, 1.0])
+    m, d = env.model, env.data
+    agent, obj64 = td["agent", "observation"].double(), td["objects", "observation"].double()
+    vel = np.zeros(6)
+    for i, name in enumerate(desk.ENTITIES):
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, m.body(name).id, vel, 0)
+        expected = np.concatenate([d.xquat[m.body(name).id], vel[3:], vel[:3]])
+        if name.endswith("_button"):
+            expected[4 + 2] += env.physics.named.data.qvel[name][0]
+        np.testing.assert_allclose(obj64[i, 3:].numpy(), expected, atol=1e-5, err_msg=name)
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, m.site("end_effector").id, vel, 0)
+    assert np.abs(vel[3:]).max() > 1e-3
+    np.testing.assert_allclose(agent[desk.EE_VEL].numpy(), vel[3:], atol=1e-5)
+    named = env.physics.named.data
+    fingers = list(robodesk_module.FINGER_JOINTS)
+    np.testing.assert_allclose(agent[desk.FINGER_QPOS].numpy(), named.qpos[fingers], atol=1e-6)
+    np.testing.assert_allclose(agent[desk.FINGER_QVEL].numpy(), named.qvel[fingers], atol=1e-5)
+    np.testing.assert_allclose(agent[desk.ARM_QVEL].numpy(),
+                               named.qvel[list(robodesk_module.ARM_JOINTS)], atol=1e-5)
     td = env.reset()
     named = env.physics.named.data
     obj = td["objects", "observation"].double()
@@ -106,6 +140,25 @@ def test_reset_follows_robodesk_and_the_seed():
     ball_x = obj[:, desk.BALL, 0]
     assert (ball_x >= -0.4 - 1e-3).all() and (ball_x <= 0.08 + 1e-3).all()
     assert np.allclose(a.initial_positions, obj[-1, :, :3].numpy(), atol=1e-6)
+    # The draws in RoboDesk's order: drawer, slide, the (x, y) shifts, the arm's noise.
+    a.set_rng_state(a.last_reset_rng_state)
+    u = np.random.default_rng()
+    u.bit_generator.state = a.last_reset_rng_state
+    drawer, slide = -0.1 * u.random(), 0.2 * u.random()
+    shifts = {body: (sx * u.random() + ox, sy * u.random())
+              for body, (sx, ox, sy) in (("flat_block", (0.3, 0, 0.07)), ("ball", (0.48, 0, 0.08)),
+                                          ("upright_block", (0.3, 0.05, 0.05)))}
+    ranges = a.model.actuator_ctrlrange[:9]
+    robot = np.asarray(robodesk_module.ROBOT_INIT_QPOS) + 0.15 * u.uniform(ranges[:, 0], ranges[:, 1])
+    mujoco.mj_setState(a.model, a.data, a._initial_state, robodesk_module._STATE_SPEC)
+    settled = {body: a.physics.named.data.qpos[body][:2].copy() for body in shifts}
+    a.reset()
+    qpos = a.physics.named.data.qpos
+    assert qpos["drawer_joint"][0] == pytest.approx(drawer) and qpos["slide_joint"][0] == pytest.approx(slide)
+    for body, shift in shifts.items():
+        np.testing.assert_allclose(qpos[body][:2], settled[body] + shift, atol=1e-12)
+    names = [*robodesk_module.ARM_JOINTS, *robodesk_module.FINGER_JOINTS]
+    np.testing.assert_allclose(qpos[names], robot, atol=1e-12)
     # Restoring the generator state of a reset reproduces it exactly.
     a.set_rng_state(a.last_reset_rng_state)
     assert torch.equal(a.reset()["objects", "observation"], first[-1])
@@ -114,6 +167,16 @@ def test_reset_follows_robodesk_and_the_seed():
 def test_actions_move_the_mocap_and_the_gripper():
     env = RoboDeskEnv(seed=1)
     td = env.reset()
+    # Each step re-anchors the mocap at the link's pose and moves it by 0.02 a.
+    link = env.model.body("panda0_link7").id
+    for a in ([1, -0.5, 0.2, 0.3, 0, -1, 0.5, 0.5], [0, 0, 0, 0, 0, 0, 0, 0]):
+        pos, quat = env.data.xpos[link].copy(), env.data.xquat[link].copy()
+        td = _step(env, td, a)
+        np.testing.assert_allclose(env.data.mocap_pos[0], pos + 0.02 * np.asarray(a[:3]), atol=1e-12)
+        np.testing.assert_allclose(env.data.mocap_quat[0], quat + 0.02 * np.asarray(a[3:7]), atol=1e-12)
+        assert np.all(env.data.ctrl[7:9] == np.clip(a[7], 0, 0.04))
+    # The scene as compiled loads from its XML alone.
+    assert mujoco.MjModel.from_xml_string(env.xml).nmocap == 1
     ee0 = td["agent", "observation"][desk.EE_POS].clone()
     for _ in range(10):
         td = _step(env, td, [0, 0, -1, 0, 0, 0, 0, 1.0])

@@ -87,7 +87,10 @@ def _ee_at(agent: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
 def test_declaration(name: str) -> None:
     task = get_task("robodesk", name)
     assert (task.env, task.num_objects, task.goal_dim, task.scoring) == ("robodesk", 8, 3, "max")
-    assert task.success_forms == task.reward_forms == ("paper",)
+    assert task.reward_forms == ("paper",)
+    # The flat-block task also has RoboDesk's effective check (D49), the published form.
+    forms = ("paper", "original") if name == "flat_block_off_table" else ("paper",)
+    assert task.success_forms == forms and task.published_success_form == forms[-1]
     assert 100 <= task.episode_steps <= 250
     config = task.planner_config()
     assert (config.num_samples, config.num_elites) == (64, 5)
@@ -235,6 +238,10 @@ def test_open_drawer_reward() -> None:
     ee = _ee_at(agent[:1].expand(5, -1), desk.drawer_handle(states))
     reward = open_drawer_reward(ee, states)
     torch.testing.assert_close(reward, 0.25 + 0.75 * torch.tensor([0.0, 1 / 3, 2 / 3, 1.0, 1.0]))
+    # RoboDesk clips the sum: 0.4 m open with the ee 0.5 m away is 0.75 * 4/3 + 0.125 -> 1.
+    away = _ee_at(agent[:1].expand(5, -1),
+                  desk.drawer_handle(states) + torch.tensor([0.0, -0.5, 0.0]))
+    torch.testing.assert_close(open_drawer_reward(away, states)[-1], torch.tensor(1.0))
     # The handle sits at its measured offset from the drawer body.
     offset = desk.drawer_handle(states) - states[:, desk.DRAWER, desk.POS]
     torch.testing.assert_close(offset, torch.tensor(desk.DRAWER_HANDLE_OFFSET).expand(5, 3))
@@ -515,6 +522,7 @@ def test_a_pressed_button_springs_back_so_episodes_score_their_best_step() -> No
     policy = _button_controller()
     td, success = env.reset(), []
     while not success or success[-1] < 1.0:
+        assert len(success) < env.max_episode_steps, "the button controller did not press it"
         td[ACTION] = policy(td)
         td = env.step(td)["next"]
         success.append(td[SUCCESS].item())

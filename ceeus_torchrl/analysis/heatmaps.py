@@ -230,12 +230,11 @@ def make_heatmap_env(env: str, *, seed: int = 0, **env_kwargs: Any) -> Any:
         >>> make_heatmap_env("playground", seed=0).object_types
         ('cube', 'cube_light', 'cylinder', 'pyramid')
     """
-    from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
+    from ceeus_torchrl.envs import ENV_CLASSES
 
-    classes = {"playground": PlaygroundEnv, "construction": ConstructionEnv}
-    if env not in classes:
+    if env not in HEATMAP_ENVS:
         raise ValueError(f"heatmaps exist for {' and '.join(HEATMAP_ENVS)} only, not {env!r}")
-    return classes[env](task="free_play", seed=seed, **env_kwargs)
+    return ENV_CLASSES[env](task="free_play", seed=seed, **env_kwargs)
 
 
 def recorded_state(env: Any) -> TensorDict:

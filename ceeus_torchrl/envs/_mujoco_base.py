@@ -1,12 +1,12 @@
 """Shared machinery of the object-centric MuJoCo environments.
 
-:class:`ObjectCentricMujocoEnv` holds what PLAYGROUND and CONSTRUCTION have in
-common: the object-centric ``Composite`` specs, action validation, fixed-length
+:class:`ObjectCentricMujocoEnv` holds what PLAYGROUND, CONSTRUCTION and ROBODESK
+have in common: the object-centric ``Composite`` specs, action validation, fixed-length
 episodes, seeding with the env's own generator and headless rendering. A
 subclass builds its MuJoCo model and implements four small hooks.
 
 :func:`framing_camera` computes the pose of a fixed camera that keeps given
-world points in view; both envs use it for their ``"overview"`` camera, the
+world points in view; every env uses it for its ``"overview"`` camera, the
 default camera of :meth:`ObjectCentricMujocoEnv.render`.
 """
 

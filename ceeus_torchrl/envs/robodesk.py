@@ -3,10 +3,10 @@ buttons, a ball and two blocks (the CEE-US variant of RoboDesk, on dm_control).
 
 The scene is RoboDesk's own ``desk.xml``, read from the installed ``robodesk``
 distribution (its Python module, which needs gym and renders on every step, is
-never imported). At load time two edits of CEE-US's port are made in code
+never imported). At load time CEE-US's edit of the scene is made in code
 through ``mujoco.MjSpec``: a mocap body welded to ``panda0_link7`` (solref
-0.02 1, solimp 0.9 0.95 0.001; identity relative pose) and an ``"overview"``
-camera that frames the desk. It is simulated through
+0.02 1, solimp 0.9 0.95 0.001; identity relative pose); the library adds an
+``"overview"`` camera that frames the desk. It is simulated through
 ``dm_control.mujoco.Physics``; set-up and reset use its named indexing.
 
 Action ``[8]`` in [-1, 1] (the original semantics, docs/method.md, "ROBODESK
@@ -27,9 +27,9 @@ Observation keys (``ceeus_torchrl.keys``); the layout is in
   joint velocities (raw units).
 * ``("objects", "observation")`` ``[8, 13]``: for the drawer, the slide, the
   red, green and blue buttons, the ball, the upright and the flat block: body
-  position, quaternion (w, x, y, z), linear and angular velocity at the body's
-  centre of mass (world frame); a button's joint position and velocity are
-  added to its z entries.
+  position, quaternion (w, x, y, z), linear and angular velocity of the body
+  frame (world coordinates, what mujoco-py's ``get_body_xvelp``/``xvelr``
+  give); a button's joint position and velocity are added to its z entries.
 * ``("objects", "static")`` ``[8, 6]``: the one-hot entity type (drawer, slide,
   button, ball, upright block, flat block).
 * ``("objects", "goal")`` ``[8, 3]``: tasks with a goal; every entity's position
@@ -71,7 +71,7 @@ WELD_SOLREF = (0.02, 1.0)
 WELD_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 OVERVIEW_AZIMUTH = 90.0
 """The overview camera looks from the robot towards the desk (+y) ..."""
-OVERVIEW_ELEVATION = -35.0
+OVERVIEW_ELEVATION = -55.0
 """... from above."""
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -118,7 +118,10 @@ def _desk_points() -> np.ndarray:
 
 def _build_spec() -> mujoco.MjSpec:
     """RoboDesk's desk with CEE-US's mocap weld and the overview camera added."""
-    spec = mujoco.MjSpec.from_file(str(desk_asset_path()))
+    path = desk_asset_path()
+    spec = mujoco.MjSpec.from_file(str(path))
+    # Absolute asset folders, so that RoboDeskEnv.xml loads from a string anywhere.
+    spec.meshdir = spec.texturedir = str(path.parent)
     spec.worldbody.add_body(name="mocap", mocap=True)
     weld = spec.add_equality(
         type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
@@ -142,8 +145,9 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
     There are always eight entities. Reset follows RoboDesk: the drawer is
     pulled out by ``0.1 U``, the slide opened by ``0.2 U``, the flat block, the
     ball and the upright block shifted in x and y, and the arm set to RoboDesk's
-    start pose perturbed by ``0.15 U`` of each actuator's control range (``U``
-    uniform in [0, 1), drawn from the env's own generator in that order).
+    start pose plus ``0.15`` times a uniform draw over each actuator's control
+    range (``U`` uniform in [0, 1); all drawn from the env's own generator, in
+    that order).
 
     Args:
         task: a ROBODESK task of :mod:`ceeus_torchrl.tasks` by name, or a :class:`Task`.
@@ -172,7 +176,7 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
     agent_dim = desk.AGENT_DIM
     object_dim = desk.ENTITY_DIM
     static_dim = desk.STATIC_DIM
-    action_dim = 8
+    action_dim = desk.ACTION_DIM
     render_camera = OVERVIEW_CAMERA
 
     def __init__(
@@ -235,25 +239,40 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         self._vel6 = np.zeros(6)
 
     def _check_scene_constants(self) -> None:
-        """Fail at load if the installed desk does not have the tasks' fixed positions."""
+        """Fail at load if the installed desk does not have the tasks' fixed geometry."""
         named = self.physics.named
         self.physics.forward()
-        found = {
-            "DRAWER_CLOSED_Y": named.data.xpos["drawer", "y"] - named.data.qpos["drawer_joint"][0],
-            "SLIDE_CLOSED_X": named.data.xpos["slide", "x"] - named.data.qpos["slide_joint"][0],
-            "BUTTON_REST_Z": named.data.xpos["green_button", "z"],
-        }
-        for name, value in found.items():
-            if abs(value - getattr(desk, name)) > 1e-9:
+        found = [  # (what, in this scene, in ceeus_torchrl.tasks.desk)
+            ("DRAWER_CLOSED_Y", named.data.xpos["drawer", "y"] - named.data.qpos["drawer_joint"][0],
+             desk.DRAWER_CLOSED_Y),
+            ("SLIDE_CLOSED_X", named.data.xpos["slide", "x"] - named.data.qpos["slide_joint"][0],
+             desk.SLIDE_CLOSED_X),
+            ("BUTTON_REST_Z", named.data.xpos["green_button", "z"], desk.BUTTON_REST_Z),
+            ("DRAWER_HANDLE_OFFSET",
+             named.data.geom_xpos["drawer_handle"] - named.data.xpos["drawer"],
+             desk.DRAWER_HANDLE_OFFSET),
+            ("SLIDE_HANDLE_OFFSET",
+             named.data.site_xpos["slide_handle"] - named.data.xpos["slide"],
+             desk.SLIDE_HANDLE_OFFSET),
+        ]
+        # desk.drawer_opening & co. read the joints off positions along these axes.
+        axes = {"drawer_joint": (0, 1, 0), "slide_joint": (1, 0, 0)}
+        axes.update({f"{color}_button": (0, 0, 1) for color in desk.BUTTONS})
+        found += [(f"the axis of {joint}", named.model.jnt_axis[joint], axis)
+                  for joint, axis in axes.items()]
+        for name, value, expected in found:
+            if not np.allclose(value, expected, atol=1e-6):
                 raise RuntimeError(
-                    f"RoboDeskEnv: the installed robodesk scene has {name} = {value:.6f}, "
-                    f"not {getattr(desk, name)} (ceeus_torchrl.tasks.desk); a different "
-                    "robodesk version? This library is checked with robodesk 1.0.0"
+                    f"RoboDeskEnv: the installed robodesk scene has {name} = "
+                    f"{np.round(value, 6).tolist()}, not {expected} (ceeus_torchrl.tasks.desk); "
+                    "a different robodesk version? This library is checked with robodesk 1.0.0"
                 )
 
     def _env_setup(self) -> None:
-        """CEE-US's one-time set-up: 10 env steps with the weld and the mocap at its
-        initial place, which lets the objects and buttons settle; reset starts from here."""
+        """CEE-US's one-time set-up: 10 env steps, which let the objects and buttons
+        settle; reset starts from here. As in the original the mocap stays at the
+        world origin meanwhile, so the weld drags the arm down; every reset
+        overwrites the arm's state and re-anchors the mocap."""
         m, d = self.model, self.data
         mujoco.mj_forward(m, d)
         for _ in range(10):
@@ -285,6 +304,10 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         qpos[list(names)] = np.asarray(ROBOT_INIT_QPOS) + ROBOT_INIT_NOISE * noise
         self.physics.named.data.qvel[list(names)] = 0.0
         mujoco.mj_forward(m, self.data)
+        # Every step re-anchors the mocap; doing it here too changes no episode but
+        # leaves no stale pull on the arm between a reset and its first step.
+        self.data.mocap_pos[self._mocap_id] = self.data.xpos[self._link7]
+        self.data.mocap_quat[self._mocap_id] = self.data.xquat[self._link7]
         self.initial_positions = self._entity_positions()
         self._sample_goal()
 
@@ -303,9 +326,9 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         return pos
 
     def _body_velocity(self, body: int) -> np.ndarray:
-        """(angular, linear) velocity at the body's centre of mass, world frame."""
+        """(angular, linear) velocity of the body frame, world coordinates."""
         mujoco.mj_objectVelocity(
-            self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, int(body), self._vel6, 0
+            self.model, self.data, mujoco.mjtObj.mjOBJ_XBODY, int(body), self._vel6, 0
         )
         return self._vel6
 

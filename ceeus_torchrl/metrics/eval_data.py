@@ -127,10 +127,23 @@ def directed_random_episodes(episodes: int, seed: int, **env_kwargs) -> TensorDi
 
 
 def uniform_random_episodes(env: Any, episodes: int, seed: int) -> TensorDictBase:
-    """``episodes`` full episodes of ``env`` under uniform random actions, batch ``[episodes, T]``.
+    """Full episodes of ``env`` under uniform random actions (a held-out model-test set).
 
-    The actions come from a generator seeded with ``seed``, so the set is the
-    same on every call with the same env seed.
+    The actions come from a torch generator seeded with ``seed``, so a fresh env
+    with the same seed gives the same set on every call.
+
+    Args:
+        env: a real env with a bounded ``action_spec``.
+        episodes: number of episodes, each ``env.max_episode_steps`` long.
+        seed: seed of the actions' generator.
+
+    Returns:
+        The transitions, batch ``[episodes, T]``.
+
+    Examples:
+        >>> env = PlaygroundEnv(seed=0, max_episode_steps=3)
+        >>> uniform_random_episodes(env, 2, seed=0)["action"].shape
+        torch.Size([2, 3, 2])
     """
     generator = torch.Generator().manual_seed(seed)
     low, high = env.action_spec.space.low, env.action_spec.space.high

@@ -424,7 +424,7 @@ class EnsembleWorldModel(TensorDictModule):
         """The paper's model for ``env``.
 
         Args:
-            env: ``"playground"`` or ``"construction"``.
+            env: ``"playground"``, ``"construction"`` or ``"robodesk"``.
             **overrides: any constructor argument; they replace the
                 environment's sizes (:data:`~ceeus_torchrl.models.ENV_DIMS`),
                 :attr:`preset_defaults` and the paper width

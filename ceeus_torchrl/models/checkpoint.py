@@ -323,8 +323,8 @@ def load_world_model(
             builds one from the saved config.
         trainer: optionally a trainer (of ``model``) to restore.
         map_location: as for ``torch.load``.
-        env: the env the model will be used in (``"playground"`` /
-            ``"construction"``); an error when the checkpoint records
+        env: the env the model will be used in (``"playground"``,
+            ``"construction"``, ``"robodesk"``); an error when the checkpoint records
             another one (its ``extra["env"]``).
         num_objects: the object count it will see; an error for a model
             with a fixed count (the MLP baseline) that differs.

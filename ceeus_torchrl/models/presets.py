@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
+from ceeus_torchrl.tasks import desk
+
 __all__ = ["ENV_DIMS", "MODEL_KINDS", "NORMALIZER_MODES", "TrainingPreset", "training_preset"]
 
 ENV_DIMS: dict[str, dict[str, int]] = {
@@ -25,7 +27,12 @@ ENV_DIMS: dict[str, dict[str, int]] = {
         "static_dim": 0,
         "action_dim": 4,
     },
-    "robodesk": {"agent_dim": 24, "object_dim": 13, "static_dim": 6, "action_dim": 8},
+    "robodesk": {
+        "agent_dim": desk.AGENT_DIM,
+        "object_dim": desk.ENTITY_DIM,
+        "static_dim": desk.STATIC_DIM,
+        "action_dim": desk.ACTION_DIM,
+    },
 }
 """State/action sizes of the environments (the README's "Conventions" keys table)."""
 
@@ -106,18 +113,15 @@ _PRESETS = MappingProxyType(
             hidden=256, lr=1e-4, weight_decay=5e-5, batch_size=256, epochs=50,
             normalizer_mode="full_buffer",
         ),
-        # ROBODESK: the original's GNN width 256; the training settings are
-        # CONSTRUCTION's, as no table gives them (docs/deviations.md D48).
-        ("gnn", "robodesk"): TrainingPreset(
-            hidden=256, lr=1e-5, weight_decay=1e-3, batch_size=125, epochs=25,
-            normalizer_mode="full_buffer",
-        ),
-        ("mlp", "robodesk"): TrainingPreset(
-            hidden=256, lr=1e-4, weight_decay=5e-5, batch_size=256, epochs=50,
-            normalizer_mode="full_buffer",
-        ),
     }
 )
+# ROBODESK: the original's GNN width 256; the training settings are CONSTRUCTION's,
+# as no table gives them (docs/deviations.md D48).
+_PRESETS = MappingProxyType({
+    **_PRESETS,
+    ("gnn", "robodesk"): dataclasses.replace(_PRESETS["gnn", "construction"], hidden=256),
+    ("mlp", "robodesk"): _PRESETS["mlp", "construction"],
+})
 
 
 def training_preset(env: str, model: str = "gnn") -> TrainingPreset:

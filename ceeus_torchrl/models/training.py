@@ -322,7 +322,7 @@ class EnsembleTrainer:
 
         Args:
             model: the ensemble to train (its class picks ``"gnn"`` or ``"mlp"``).
-            env: ``"playground"`` or ``"construction"``.
+            env: ``"playground"``, ``"construction"`` or ``"robodesk"``.
             **overrides: any constructor argument.
 
         Returns:

@@ -75,7 +75,7 @@ class TaskReward(TensorDictModule):
 
     Args:
         task: a :class:`~ceeus_torchrl.tasks.Task`, or its name together with ``env``.
-        env: ``"playground"`` or ``"construction"`` when ``task`` is a name.
+        env: ``"playground"``, ``"construction"`` or ``"robodesk"`` when ``task`` is a name.
         form: one of ``task.reward_forms`` (``"original"``: the original code's
             cost, where it differs; docs/deviations.md D12 and D16).
         constants: the task's set-up constants (``task.constants(real_env)``);

@@ -26,6 +26,7 @@ import torch
 from ceeus_torchrl.tasks.base import Task
 
 __all__ = [
+    "ACTION_DIM",
     "DeskTask",
     "AGENT_DIM",
     "ARM_QPOS",
@@ -96,6 +97,8 @@ ENTITY_DIM = 13
 EE_POS, FINGER_QPOS, ARM_QPOS = slice(0, 3), slice(3, 5), slice(5, 12)
 EE_VEL, FINGER_QVEL, ARM_QVEL = slice(12, 15), slice(15, 17), slice(17, 24)
 AGENT_DIM = 24
+ACTION_DIM = 8
+"""Mocap position delta (3), quaternion delta (4), gripper (1)."""
 
 DRAWER_CLOSED_Y = 0.85
 """y of the drawer body with its joint at 0 (closed); opening moves it to -y."""

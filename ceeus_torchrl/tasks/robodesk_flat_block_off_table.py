@@ -1,8 +1,11 @@
 """ROBODESK Flat block off table: push the flat block off the desk, leave the others.
 
-Success (RoboDesk's): the flat block's z is below 0.6 m (the desk top is at
-0.76 m) while the ball and the upright block each are within 0.01 m (3-D) of
-their positions at reset, the goal. An episode counts as solved once success
+Success (RoboDesk's, as written): the flat block's z is below 0.6 m (the desk
+top is at 0.76 m) while the ball and the upright block each are within 0.01 m
+(3-D) of their positions at reset, the goal. ``success_form="original"``
+checks the flat block alone, which is what RoboDesk's code amounts to (its
+reset positions are a view of the live simulator array, docs/deviations.md
+D49); the zero-shot recipes default to it, as to every task's original form. An episode counts as solved once success
 held at some step (``scoring = "max"``).
 
 Dense reward (RoboDesk's push-off-table terms, on the state alone), with
@@ -58,11 +61,19 @@ def flat_block_off_table_reward(
     return 0.75 * task + 0.25 * desk.reach_reward(agent, block)
 
 
-def flat_block_off_table_success(objects: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """1 where the flat block is off the desk and the others stayed put, else 0 (``[...]``)."""
+def flat_block_off_table_success(
+    objects: torch.Tensor, goal: torch.Tensor, form: str = "paper"
+) -> torch.Tensor:
+    """1 where the flat block is off the desk and the others stayed put, else 0 (``[...]``).
+
+    ``form="original"`` checks the flat block alone: what RoboDesk's check
+    amounts to, since the reset positions it compares with are a view of the
+    live simulator array (docs/deviations.md D49).
+    """
     off = objects[..., desk.FLAT_BLOCK, 2] < OFF_TABLE_Z
-    for index in _OTHERS:
-        off = off & (desk.moved(objects, goal, index) < STAY_PUT_THRESHOLD)
+    if form == "paper":
+        for index in _OTHERS:
+            off = off & (desk.moved(objects, goal, index) < STAY_PUT_THRESHOLD)
     return off.to(objects.dtype)
 
 
@@ -82,14 +93,17 @@ class FlatBlockOffTable(desk.DeskTask):
         >>> objects[1, desk.BALL, 0] = 0.02  # ... but the ball rolled 2 cm
         >>> task.success(None, objects, goal).tolist()
         [1.0, 0.0]
+        >>> task.success(None, objects, goal, form="original").tolist()  # the flat block alone
+        [1.0, 1.0]
     """
 
     name = "flat_block_off_table"
     episode_steps = 250
     eval_seed = 3104
+    success_forms = ("paper", "original")
 
     def reward(self, agent, objects, goal, *, form: str = "paper", **context: Any) -> torch.Tensor:
         return flat_block_off_table_reward(agent, objects, goal)
 
     def success(self, agent, objects, goal, *, form: str = "paper") -> torch.Tensor:
-        return flat_block_off_table_success(objects, goal)
+        return flat_block_off_table_success(objects, goal, form)

@@ -6,7 +6,7 @@ counts as solved once success held at some step (``scoring = "max"``, the
 semantics of RoboDesk's ``"success"`` reward).
 
 Dense reward (RoboDesk's drawer terms, on the state alone):
-``R = 0.75 · clip(opening / 0.3, 0, 1) + 0.25 · clip(1 - ||ee - handle||, 0, 1)``,
+``R = clip(0.75 · opening / 0.3 + 0.25 · clip(1 - ||ee - handle||, 0, 1), 0, 1)``,
 with the handle at a fixed offset from the drawer body
 (:data:`~ceeus_torchrl.tasks.desk.DRAWER_HANDLE_OFFSET`).
 
@@ -46,8 +46,10 @@ DRAWER_PROGRESS_SCALE = 0.3
 
 def open_drawer_reward(agent: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
     """Dense drawer reward ``[...]`` in [0, 1] (see the module docstring)."""
-    progress = (desk.drawer_opening(objects) / DRAWER_PROGRESS_SCALE).clamp(0.0, 1.0)
-    return 0.75 * progress + 0.25 * desk.reach_reward(agent, desk.drawer_handle(objects))
+    # RoboDesk clips the sum, not the progress: past 0.3 m the reach term still counts.
+    progress = desk.drawer_opening(objects).abs() / DRAWER_PROGRESS_SCALE
+    reach = desk.reach_reward(agent, desk.drawer_handle(objects))
+    return (0.75 * progress + 0.25 * reach).clamp(0.0, 1.0)
 
 
 def open_drawer_success(objects: torch.Tensor) -> torch.Tensor:
