@@ -261,6 +261,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         self.last_reset_rng_state: dict | None = None
         self._elapsed_steps = 0
         self._renderer: mujoco.Renderer | None = None
+        self._velocity_buffer = np.zeros(6)
         if seed is not None:
             self.set_seed(seed)
 
@@ -419,6 +420,16 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         td.set("terminated", torch.zeros(1, dtype=torch.bool, device=self.device))
         td.set("truncated", torch.tensor([truncated], device=self.device))
         return td
+
+    def _velocity(self, objtype: mujoco.mjtObj, obj_id: int) -> np.ndarray:
+        """(angular, linear) velocity ``[6]`` of a site or body, world coordinates.
+
+        The returned buffer is reused by the next call: copy what you keep.
+        """
+        mujoco.mj_objectVelocity(
+            self.model, self.data, objtype, int(obj_id), self._velocity_buffer, 0
+        )
+        return self._velocity_buffer
 
     # -------------------------------------------------------------- rendering
     render_camera: int | str = -1

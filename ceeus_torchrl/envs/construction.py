@@ -268,7 +268,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             for i in range(n)
         ]
         self._target_sites = np.array([t for t in targets if t >= 0], dtype=int)
-        self._vel6 = np.zeros(6)
 
     def _env_setup(self) -> None:
         """One-time setup of gym's ``FetchEnv._env_setup`` (docs/method.md, "CONSTRUCTION scene")."""
@@ -386,25 +385,19 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         target[2] = max(target[2], TABLE_HEIGHT)
         return target
 
-    def _site_velocity(self, site: int) -> np.ndarray:
-        mujoco.mj_objectVelocity(
-            self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, int(site), self._vel6, 0
-        )
-        return self._vel6
-
     def _observation(self) -> dict[str, np.ndarray]:
         d = self.data
         dt = self.dt
         agent = np.empty(10)
         agent[0:3] = d.site_xpos[self._grip_site]
         agent[3:5] = d.qpos[self._finger_qpos]
-        agent[5:8] = self._site_velocity(self._grip_site)[3:6] * dt
+        agent[5:8] = self._velocity(mujoco.mjtObj.mjOBJ_SITE, self._grip_site)[3:6] * dt
         agent[8:10] = d.qvel[self._finger_dof] * dt
         objects = np.empty((self.num_objects, 12))
         objects[:, 0:3] = d.site_xpos[self._object_sites]
         objects[:, 3:6] = mat2euler(d.site_xmat[self._object_sites].reshape(-1, 3, 3))
         for i, site in enumerate(self._object_sites):
-            vel = self._site_velocity(site)
+            vel = self._velocity(mujoco.mjtObj.mjOBJ_SITE, site)
             objects[i, 6:9] = vel[3:6] * dt
             objects[i, 9:12] = vel[0:3] * dt
         out = {"agent": agent, "objects": objects}

@@ -236,7 +236,6 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         for i, name in enumerate(desk.ENTITIES):
             static[i, desk.ENTITY_TYPES.index(desk.ENTITY_TYPE_OF[name])] = 1.0
         self._static = static
-        self._vel6 = np.zeros(6)
 
     def _check_scene_constants(self) -> None:
         """Fail at load if the installed desk does not have the tasks' fixed geometry."""
@@ -325,19 +324,11 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         pos[self._button_rows, 2] += self.data.qpos[self._button_qpos]
         return pos
 
-    def _body_velocity(self, body: int) -> np.ndarray:
-        """(angular, linear) velocity of the body frame, world coordinates."""
-        mujoco.mj_objectVelocity(
-            self.model, self.data, mujoco.mjtObj.mjOBJ_XBODY, int(body), self._vel6, 0
-        )
-        return self._vel6
-
     def _observation(self) -> dict[str, np.ndarray]:
-        m, d = self.model, self.data
+        d = self.data
         agent = np.empty(desk.AGENT_DIM)
         agent[desk.EE_POS] = d.site_xpos[self._ee_site]
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._ee_site, self._vel6, 0)
-        agent[desk.EE_VEL] = self._vel6[3:6]
+        agent[desk.EE_VEL] = self._velocity(mujoco.mjtObj.mjOBJ_SITE, self._ee_site)[3:6]
         qpos, qvel = d.qpos[self._robot_qpos], d.qvel[self._robot_dof]
         agent[desk.FINGER_QPOS], agent[desk.ARM_QPOS] = qpos[:2], qpos[2:]
         agent[desk.FINGER_QVEL], agent[desk.ARM_QVEL] = qvel[:2], qvel[2:]
@@ -345,7 +336,7 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         objects[:, desk.POS] = self._entity_positions()
         objects[:, desk.QUAT] = d.xquat[self._bodies]
         for i, body in enumerate(self._bodies):
-            vel = self._body_velocity(body)
+            vel = self._velocity(mujoco.mjtObj.mjOBJ_XBODY, body)  # the body frame
             objects[i, desk.LIN_VEL] = vel[3:6]
             objects[i, desk.ANG_VEL] = vel[0:3]
         objects[self._button_rows, desk.LIN_VEL.start + 2] += d.qvel[self._button_dof]
