@@ -27,7 +27,6 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
-from ceeus_torchrl.analysis.heatmaps import HEATMAP_ENVS
 from ceeus_torchrl.envs.construction import MAX_BLOCKS
 from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
 from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble, training_preset
@@ -409,11 +408,15 @@ class FreePlayConfig(RecipeConfig):
         _at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
         if self.heatmap_bin_size is not None:
             _require(self, self.heatmap_bin_size > 0, "heatmap_bin_size", "> 0 (metres) or null")
-        if self.heatmap_every and self.env.name not in HEATMAP_ENVS:
-            raise ValueError(
-                f"FreePlayConfig.heatmap_every: heatmaps exist for "
-                f"{' and '.join(HEATMAP_ENVS)} only (a grid of agent positions), "
-                f"not env={self.env.name}; leave heatmap_every=0")
+        if self.heatmap_every:
+            # Imported here: the heatmap module loads matplotlib, which start-up need not.
+            from ceeus_torchrl.analysis.heatmaps import HEATMAP_ENVS
+
+            if self.env.name not in HEATMAP_ENVS:
+                raise ValueError(
+                    f"FreePlayConfig.heatmap_every: heatmaps exist for "
+                    f"{' and '.join(HEATMAP_ENVS)} only (a grid of agent positions), "
+                    f"not env={self.env.name}; leave heatmap_every=0")
         if self.heatmap_every and self.model.ensemble_size < 2:
             raise ValueError(
                 f"FreePlayConfig.heatmap_every needs an ensemble (the heatmaps show its "

@@ -36,7 +36,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from ceeus_torchrl.analysis import heatmaps
 from ceeus_torchrl.models import checkpoint_path, load_world_model
-from ceeus_torchrl.tasks import get_task
 
 configs.register_heatmaps()
 
@@ -73,9 +72,7 @@ def checkpoint_files(spec: str, iterations: list[int] | None) -> list[tuple[Path
 def env_kwargs(env: str, cfg: configs.HeatmapConfig) -> dict[str, Any]:
     """The env's object arguments: ``num_objects``, else the first run's own, else the default."""
     if cfg.num_objects is not None:
-        if env == "playground":
-            return {"objects": get_task(env, "free_play").object_types(cfg.num_objects)}
-        return {"num_blocks": cfg.num_objects}
+        return configs.object_kwargs(env, "free_play", cfg.num_objects)
     for spec in cfg.checkpoints:
         saved = Path(spec) / "config.yaml"
         if Path(spec).is_dir() and saved.is_file():
