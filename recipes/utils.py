@@ -1019,6 +1019,31 @@ def load_resume_state(folder: Path, state: Mapping, *, model, trainer, env, buff
                    planner_state=state["rng"]["planner"] if exact else None)
 
 
+def free_play_data(run_dir: Path) -> tuple[dict, TensorDictBase]:
+    """A free-play run's saved config and its transitions ``[M]``, in collection order.
+
+    The transitions are the replay buffer of the run's latest checkpoint (its
+    resume state), read into memory; each episode's steps are contiguous.
+    Raises :class:`ConfigError` naming the directory when it holds no run.
+    """
+    import tempfile
+
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+    folder = find_resume_state(run_dir) if run_dir.is_dir() else None
+    if folder is None:
+        raise ConfigError(f"{run_dir} holds no free-play run with a checkpoint "
+                          "(give a run directory of recipes/cee_us.py)")
+    saved = read_resume_state(folder)["config"]
+    env = saved["env"]
+    size = env["iterations"] * env["episodes_per_iteration"] * env["episode_length"]
+    with tempfile.TemporaryDirectory() as scratch:
+        buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(size, scratch_dir=scratch))
+        buffer.loads(folder / "buffer")
+        transitions = buffer[:len(buffer)].clone().to_tensordict()  # into memory, then the scratch goes
+    return saved, transitions
+
+
 def truncate_csv_logs(log_dir: Path, start_iteration: int) -> None:
     """Drop CSV rows logged at or after ``start_iteration`` (work redone after a resume)."""
     for csv_file in Path(log_dir).rglob("*.csv"):

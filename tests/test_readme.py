@@ -17,7 +17,7 @@ README = ROOT / "README.md"
 QUICK = re.findall(r"^(python recipes/\w+\.py [^#\n]*?)\s+# quick$", README.read_text(), flags=re.M)
 COMMANDS = [
     (match[1], " ".join(match[2].split()))
-    for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate|heatmaps|analyse|plots)\.py([^`#\n]*)",
+    for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate|heatmaps|analyse|plots|offline_rl)\.py([^`#\n]*)",
                              README.read_text().replace("\\\n", " "))  # joins continued lines
 ]
 
@@ -71,7 +71,7 @@ def test_readme_lists_the_recipe_commands():
     assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
     assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
     assert len([c for c in COMMANDS if c[0] == "evaluate"]) >= 6
-    for recipe in ("heatmaps", "analyse", "plots"):
+    for recipe in ("heatmaps", "analyse", "plots", "offline_rl"):
         assert any(c[0] == recipe for c in COMMANDS), recipe
 
 
@@ -92,6 +92,7 @@ def test_readme_quick_commands_work_when_copied(tmp_path):
                               capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0, f"{line}\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
     assert (tmp_path / "runs" / "evaluate" / "smoke" / "results.md").is_file()
+    assert (tmp_path / "runs" / "offline_rl" / "smoke" / "results.md").is_file()
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
 _REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
              "evaluate": configs.register_evaluate, "heatmaps": configs.register_heatmaps,
-             "analyse": configs.register_analyse, "plots": configs.register_plots}
+             "analyse": configs.register_analyse, "plots": configs.register_plots,
+             "offline_rl": configs.register_offline_rl}
 ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
 
 
@@ -35,7 +36,8 @@ def _compose(recipe: str, *overrides: str):
     for group in ("env", "model", "model_preset", "intrinsic_reward", "task"):
         ConfigStore.instance().repo.pop(group, None)
     _REGISTER[recipe]()
-    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES else "")
+    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
+                                   else "offline" if recipe == "offline_rl" else "")
     with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
         return compose(config_name=recipe, overrides=list(overrides))
 

@@ -1,7 +1,9 @@
 """The task registry: one file per task, each declaring everything that defines it.
 
-PLAYGROUND: ``free_play``, ``push``. CONSTRUCTION: ``free_play``, ``stack``,
-``multitower``, ``pick_and_place``, ``throw``, ``flip``. ROBODESK:
+PLAYGROUND: ``free_play``, ``push`` and the offline-RL goal tasks
+``reach_agent``, ``move_object``. CONSTRUCTION: ``free_play``, ``stack``,
+``multitower``, ``pick_and_place``, ``throw``, ``flip`` and the goal tasks
+``reach_ee``, ``move_block``. ROBODESK:
 ``free_play``, ``open_drawer``, ``open_slide``, ``push_green``,
 ``flat_block_off_table``. Envs, the task-reward
 module, metrics and recipes all read from here. Every module of this package
@@ -12,7 +14,7 @@ imported. See the README, "Add your own task".
 Examples:
     >>> from ceeus_torchrl.tasks import get_task, task_names
     >>> sorted(task_names("construction"))
-    ['flip', 'free_play', 'multitower', 'pick_and_place', 'stack', 'throw']
+    ['flip', 'free_play', 'move_block', 'multitower', 'pick_and_place', 'reach_ee', 'stack', 'throw']
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from ceeus_torchrl.tasks.base import (
 
 # Importing a task file registers its task.
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-    if _module not in ("base", "blocks", "desk"):
+    if _module not in ("base", "blocks", "desk", "goals"):
         importlib.import_module(f"{__name__}.{_module}")
 
 __all__ = ["Task", "get_task", "register_task", "task_names", "unregister_task"]

@@ -7,9 +7,10 @@ grip position at 0:3; goals are ``[..., N, 3]`` (Flip: goal Euler angles).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-__all__ = ["TARGET_RANGE", "block_distances", "check_blocks"]
+__all__ = ["TARGET_RANGE", "block_distances", "check_blocks", "sample_lift_goal"]
 
 TARGET_RANGE = 0.15
 """Half-width of the box around the gripper's start in which goals are drawn (m)."""
@@ -40,3 +41,18 @@ def block_distances(objects: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """
     check_blocks(objects, goal)
     return torch.linalg.vector_norm(objects[..., :3] - goal, dim=-1)
+
+
+def sample_lift_goal(initial_gripper_pos: np.ndarray, height_offset: float,
+                     rng: np.random.Generator) -> np.ndarray:
+    """A block goal ``[3]`` near the gripper's start, in the air with probability 0.5.
+
+    ``g0 + U(-0.15, 0.15)^3 + (-0.05, 0, 0)`` with ``z`` on the table
+    (``height_offset``), raised by ``U(0.1, 0.45)`` in half of the draws (the
+    first goal of Pick & Place, and the goal of the offline ``move_block``).
+    """
+    goal = initial_gripper_pos + rng.uniform(-TARGET_RANGE, TARGET_RANGE, 3) + np.array([-0.05, 0.0, 0.0])
+    goal[2] = height_offset
+    if rng.uniform() < 0.5:
+        goal[2] += rng.uniform(0.1, 0.45)
+    return goal

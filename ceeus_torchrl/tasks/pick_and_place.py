@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ceeus_torchrl.tasks.base import Task, register_task
-from ceeus_torchrl.tasks.blocks import TARGET_RANGE, block_distances
+from ceeus_torchrl.tasks.blocks import TARGET_RANGE, block_distances, sample_lift_goal
 
 __all__ = [
     "PICK_AND_PLACE_EVAL_THRESHOLD",
@@ -76,11 +76,7 @@ class PickAndPlace(Task):
     def sample_goal(self, env: Any, rng: np.random.Generator) -> np.ndarray:
         n, g0, h = env.num_objects, env.initial_gripper_pos, env.height_offset
         goals = np.zeros((n, 3))
-        first = g0 + rng.uniform(-TARGET_RANGE, TARGET_RANGE, 3) + np.array([-0.05, 0.0, 0.0])
-        first[2] = h
-        if rng.uniform() < 0.5:
-            first[2] += rng.uniform(0.1, 0.45)
-        goals[0] = first
+        goals[0] = sample_lift_goal(g0, h, rng)
         for i in range(1, n):
             xy = g0[:2] + rng.uniform(-TARGET_RANGE, TARGET_RANGE, 2)
             while not all(np.linalg.norm(xy - goals[j, :2]) > 0.071 for j in range(i)):
