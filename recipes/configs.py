@@ -880,7 +880,7 @@ class OfflineRLConfig(BudgetedConfig):
         if self.labels is not None:
             _require(self, len(self.labels) == len(self.datasets)
                      and len(set(self.labels)) == len(self.labels), "labels",
-                     f"{len(self.datasets)} distinct names, one per dataset")
+                     f"a list of distinct names, one per dataset ({len(self.datasets)})")
         for name in ("transitions", "steps", "eval_every", "eval_episodes", "test_episodes",
                      "patience", "num_threads"):
             if getattr(self, name) is not None:
@@ -889,6 +889,10 @@ class OfflineRLConfig(BudgetedConfig):
         _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
         _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
+        # PLAYGROUND's agent state is (x, y, vx, vy): no end effector to be relative to.
+        _require(self, not (self.relative_positions and self.env != "construction"),
+                 "relative_positions", "null or false outside CONSTRUCTION (its blocks "
+                 "relative to the end effector)")
 
     @property
     def her_strategy(self) -> str:

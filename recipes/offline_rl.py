@@ -16,8 +16,9 @@ the comparison table (``results.json``, ``results.md``): tasks x datasets.
 Each task x dataset trains in ``output_dir/<task>/<label>/``, with its
 TorchRL logger's scalars, atomic checkpoints (every evaluation) and, once
 done, ``policy.pt`` (the selected actor) and ``result.json``. The first
-Ctrl-C (or SIGTERM) saves the current step and stops; the same command
-resumes exactly where it stopped and skips what is done.
+Ctrl-C (or SIGTERM) saves the current step and stops; the same command with
+that ``output_dir=`` resumes exactly where it stopped (on the same device)
+and skips what is done.
 
     python recipes/offline_rl.py env=playground tasks=[reach_agent,move_object] \\
         datasets=[runs/cee_us/pg_cee_us,runs/cee_us/pg_random]
@@ -96,13 +97,18 @@ def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: stopping.StopS
                 f"{len(d['transitions'])} transitions")
     for d, label in zip(datasets, cfg.labels or dataset_labels(datasets), strict=True):
         d["label"] = label
+    if len({safe_name(d["label"]) for d in datasets}) < len(datasets):
+        raise utils.ConfigError("config value labels is invalid: two labels give the same "
+                                "folder name; give labels that differ in letters or digits")
     check_resumable(cfg, run_dir)
+    check_same_data(run_dir, size, datasets)
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+    write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    write_atomic(run_dir / "datasets.json", json.dumps(data_record(size, datasets), indent=1))
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     with utils.log_file(run_dir / "offline_rl.log"), logging_redirect_tqdm():
         log.info("offline RL in %s: %d transitions of each of %s", run_dir, size,
@@ -158,6 +164,28 @@ def check_resumable(cfg: configs.OfflineRLConfig, run_dir: Path) -> None:
                                 "(start a new output_dir instead):\n  " + "\n  ".join(differ))
 
 
+def data_record(size: int, datasets: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the run trains on: the transitions per dataset and each run's size."""
+    return {"transitions": size,
+            "datasets": {d["path"]: len(d["transitions"]) for d in datasets}}
+
+
+def check_same_data(run_dir: Path, size: int, datasets: list[dict[str, Any]]) -> None:
+    """A resumed run trains on the data it started with (a free-play run may have grown)."""
+    saved_file = run_dir / "datasets.json"
+    if saved_file.is_file() and json.loads(saved_file.read_text()) != data_record(size, datasets):
+        raise utils.ConfigError(
+            f"cannot resume the run in output_dir: its datasets have changed since it started "
+            f"(it recorded {saved_file.read_text().strip()}); start a new output_dir or give "
+            "transitions= as the run had it")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[str, Any], size: int,
                    device: torch.device, run_dir: Path, stop: stopping.StopSignals) -> dict[str, Any]:
     """Train CQL for one task on one dataset (or resume, or read the finished result)."""
@@ -165,6 +193,7 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
     if (out / "result.json").is_file():
         log.info("%s on %s: done before, %s", task_name, dataset["label"], out / "result.json")
         return json.loads((out / "result.json").read_text())
+    stop.check()
     out.mkdir(parents=True, exist_ok=True)
     task = get_task(cfg.env, task_name)
     relative = cfg.with_relative_positions
@@ -176,6 +205,7 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
     probe = env_class(task=task, **dataset["env_kwargs"])
     data = goal_transitions(dataset["transitions"][:size], task, probe=probe,
                             relative_positions=relative, rng=np.random.default_rng(cfg.seed))
+    length = task.episode_length(probe.num_objects)
     probe.close()
     buffer = make_goal_buffer(data, task, strategy=cfg.her_strategy, replay_k=cfg.her.replay_k,
                               batch_size=cfg.cql.batch_size)
@@ -183,15 +213,14 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
                          data["action"].shape[-1], cfg.cql, device=device)
     trainer = CQLTrainer(loss, cfg.cql)
     actor = loss.actor_network
-    length = task.episode_length(probe.num_objects)
     base = env_class(task=task, max_episode_steps=length, device=device, **dataset["env_kwargs"])
     env = TransformedEnv(base, GoalObservation(task, relative))
     selection = episode_seeds(cfg.eval_seed, cfg.resolved("eval_episodes"))
 
     # What a checkpoint holds besides the trainer: the losses summed since the last evaluation
     # (their means are logged there), the evaluations, the best one and its actor's weights.
-    state = {"step": 0, "loss_sums": {}, "history": [], "best": None, "best_actor": None,
-             "stale": 0, "stopped_early": False}
+    state = {"step": 0, "loss_sums": {}, "loss_steps": 0, "history": [], "best": None,
+             "best_actor": None, "stale": 0, "stopped_early": False}
     checkpoint = out / "checkpoint.pt"
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, trainer)
@@ -208,12 +237,14 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
             for key, value in trainer.step(batch_on(buffer.sample(), device)).items():
                 sums[key] = sums.get(key, 0) + value
             state["step"] += 1
+            state["loss_steps"] += 1
             bar.update()
             if state["step"] % eval_every == 0 or state["step"] == steps:
                 success = float(np.mean(evaluate_policy(env, actor, selection, length)))
                 record = {"step": state["step"], "success": success,
-                          **{k: float(v) / eval_every for k, v in sums.items()}}
+                          **{k: float(v) / state["loss_steps"] for k, v in sums.items()}}
                 sums.clear()
+                state["loss_steps"] = 0
                 state["history"].append(record)
                 for key, value in record.items():
                     if key != "step":
@@ -225,12 +256,14 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
                                            for k, v in actor.state_dict().items()}
                 else:
                     state["stale"] += 1
-                state["stopped_early"] = cfg.patience is not None and state["stale"] >= cfg.patience
+                state["stopped_early"] = (cfg.patience is not None and state["stale"] >= cfg.patience
+                                          and state["step"] < steps)
                 bar.set_postfix(success=f"{success:.2f}", best=f"{state['best']['success']:.2f}")
                 save_checkpoint(checkpoint, trainer, state)
             stop.check()
     except stopping.StopRequested:
         bar.close()
+        env.close()
         save_checkpoint(checkpoint, trainer, state)
         log.info("%s on %s: saved gradient step %d", task_name, dataset["label"], state["step"])
         raise
@@ -260,8 +293,7 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
         "random_success": random_mean, "random_success_stderr": random_stderr,
         "history": state["history"],
     }
-    (out / ".result.json.tmp").write_text(json.dumps(result, indent=1))
-    (out / ".result.json.tmp").replace(out / "result.json")
+    write_atomic(out / "result.json", json.dumps(result, indent=1))
     log.info("%s on %s: success %.2f ± %.2f (random actions %.2f), policy of step %d%s",
              task_name, dataset["label"], mean, stderr, random_mean, state["best"]["step"],
              ", stopped early" if state["stopped_early"] else "")
@@ -279,8 +311,10 @@ def safe_name(label: str) -> str:
 
 def save_checkpoint(path: Path, trainer: CQLTrainer, state: dict[str, Any]) -> None:
     """Everything an exact resume needs, written atomically."""
+    # CQLLoss samples on the loss's device: on CUDA the CUDA generators matter too.
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
     atomic_torch_save({"format": CHECKPOINT_FORMAT, **state, "trainer": trainer.state_dict(),
-                       "torch_rng": torch.get_rng_state()}, path)
+                       "torch_rng": torch.get_rng_state(), "cuda_rng": cuda}, path)
 
 
 def load_checkpoint(path: Path, trainer: CQLTrainer) -> dict[str, Any]:
@@ -291,6 +325,9 @@ def load_checkpoint(path: Path, trainer: CQLTrainer) -> dict[str, Any]:
         raise utils.ConfigError(f"cannot resume: {err}") from None
     trainer.load_state_dict(saved.pop("trainer"))
     torch.set_rng_state(saved.pop("torch_rng"))
+    cuda = saved.pop("cuda_rng", None)
+    if cuda is not None and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)  # exact on the same device (a CPU resume is not)
     saved.pop("format")
     return saved
 
@@ -299,7 +336,7 @@ def write_table(results: list[dict[str, Any]], cfg: configs.OfflineRLConfig, run
     """``results.json`` and ``results.md``: test success per task (rows) and dataset (columns)."""
     labels = list(dict.fromkeys(r["dataset"] for r in results))
     summary = [{k: v for k, v in r.items() if k != "history"} for r in results]
-    (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
+    write_atomic(run_dir / "results.json", json.dumps(summary, indent=1))
     lines = [f"Offline RL (CQL) on {cfg.env} free-play data: test success of the selected "
              f"policy, mean ± standard error over {summary[0]['test_episodes']} episodes; "
              f"{summary[0]['transitions']} transitions per dataset, relabelling "
@@ -313,7 +350,7 @@ def write_table(results: list[dict[str, Any]], cfg: configs.OfflineRLConfig, run
                  for label in labels]
         cells.append(f"{first['random_success']:.2f} ± {first['random_success_stderr']:.2f}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    (run_dir / "results.md").write_text("\n".join(lines) + "\n")
+    write_atomic(run_dir / "results.md", "\n".join(lines) + "\n")
     log.info("results: %s\n%s", run_dir / "results.md", "\n".join(lines[2:]))
 
 

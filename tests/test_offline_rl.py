@@ -24,7 +24,7 @@ from ceeus_torchrl.offline import (
     make_cql_loss,
 )
 from ceeus_torchrl.offline.data import flat_state, goal_transitions, make_goal_buffer
-from ceeus_torchrl.offline.evaluation import evaluate_policy
+from ceeus_torchrl.offline.evaluation import evaluate_policy, uniform_actions
 from ceeus_torchrl.tasks import get_task
 
 GOAL_TASKS = [("playground", "reach_agent"), ("playground", "move_object"),
@@ -174,7 +174,7 @@ def test_cql_settings_reach_the_loss_the_networks_and_the_optimisers():
                     hidden=16, layers=2, gamma=0.9, tau=0.01)
     loss = make_cql_loss(5, 2, 3, s)
     trainer = CQLTrainer(loss, s)
-    assert loss.min_q_weight == 3.0 and loss.num_random == 7
+    assert loss.min_q_weight == 1.5 and loss.num_random == 7  # d3rlpy's weight: half of CQLLoss's sum
     assert torch.isclose(loss.log_alpha.exp(), torch.tensor(0.5))
     assert loss.value_estimator.gamma == pytest.approx(0.9)
     assert trainer.target_update.eps == pytest.approx(0.99)
@@ -209,16 +209,30 @@ def test_a_cql_step_moves_every_part_and_the_targets():
     assert "log_alpha" in changed
 
 
-def test_evaluation_plays_the_same_episodes_for_the_same_seeds():
+def steer_to_goal(td: TensorDict) -> TensorDict:
+    """A scripted PLAYGROUND controller: push the agent to the goal, braking near it."""
+    obs = td["observation"]
+    return td.set("action", (3.0 * (td["desired_goal"] - obs[:2]) - 1.0 * obs[2:4]).clamp(-1, 1))
+
+
+def test_evaluation_scores_the_last_step_and_replays_the_same_episodes():
+    """A controller that reaches the target scores 1, random actions about 0; a seed
+    replays the same start, target and random actions."""
     base = PlaygroundEnv(task="reach_agent")
     env = TransformedEnv(base, GoalObservation(base.task_def, False))
-    loss = make_cql_loss(28, 2, 2, CQLSettings(hidden=8, layers=1))
-    first = evaluate_policy(env, loss.actor_network, [3, 4], steps=5)
-    assert evaluate_policy(env, loss.actor_network, [3, 4], steps=5) == first
-    env.set_seed(3)
-    goal = env.reset()["desired_goal"]
+    seeds = list(range(10))
+    assert np.mean(evaluate_policy(env, steer_to_goal, seeds, steps=100)) >= 0.9
+    assert np.mean(evaluate_policy(env, steer_to_goal, seeds, steps=2)) == 0.0  # not there yet
+    assert np.mean(evaluate_policy(env, None, seeds, steps=100)) <= 0.1
+    finals = []
+    for _ in range(2):
+        env.set_seed(3)
+        finals.append(env.rollout(20, uniform_actions(env, 3), break_when_any_done=False))
+    assert torch.equal(finals[0]["next", "observation"], finals[1]["next", "observation"])
     env.set_seed(4)
-    assert not torch.equal(env.reset()["desired_goal"], goal)
+    other = env.rollout(20, uniform_actions(env, 4), break_when_any_done=False)
+    assert not torch.equal(other["desired_goal"][0], finals[0]["desired_goal"][0])
+    assert not torch.equal(other["action"], finals[0]["action"])
 
 
 # ------------------------------------------------------------- the recipe
@@ -269,8 +283,12 @@ def test_offline_rl_trains_every_task_on_every_dataset_and_writes_the_table(play
         ("move_object", "CEE-US"), ("move_object", "random exploration (GNN)")]
     for r in rows:
         assert r["transitions"] == 40 and r["her"] == "future" and r["gradient_steps"] == 40
-        assert r["selected_step"] in (20, 40) and 0.0 <= r["success"] <= 1.0
-        assert r["test_episodes"] == 2
+        assert r["test_episodes"] == 2 and not r["stopped_early"]
+        folder = "CEE-US" if r["dataset"] == "CEE-US" else "random_exploration_GNN"
+        history = json.loads((out / r["task"] / folder / "result.json").read_text())["history"]
+        best = max(history, key=lambda h: h["success"])  # the first of the best
+        assert (r["selected_step"], r["selection_success"]) == (best["step"], best["success"])
+    assert len({r["random_success"] for r in rows if r["task"] == "reach_agent"}) == 1
     table = (out / "results.md").read_text()
     assert "| task | CEE-US | random exploration (GNN) | random actions |" in table
     assert table.count("\n| reach_agent |") == 1 and table.count("\n| move_object |") == 1
@@ -279,6 +297,8 @@ def test_offline_rl_trains_every_task_on_every_dataset_and_writes_the_table(play
     loss = make_cql_loss(policy["observation_dim"], policy["goal_dim"], policy["action_dim"],
                          CQLSettings(**policy["cql"]))
     loss.actor_network.load_state_dict(policy["actor"])  # a user rebuilds the selected policy
+    saved = torch.load(folder / "checkpoint.pt", weights_only=True)
+    assert all(torch.equal(policy["actor"][k], v) for k, v in saved["best_actor"].items())
     assert policy["observation_dim"] == 4 + 4 * 6 and policy["goal_dim"] == 2
     steps = [int(r.split(",")[0]) for r in (folder / "logs" / "scalars" / "success.csv")
              .read_text().splitlines()]
@@ -398,3 +418,35 @@ def test_cql_on_a_few_thousand_random_transitions_reaches_the_agent_goal():
     random_actions = float(np.mean(evaluate_policy(play, None, test, 100)))
     assert random_actions <= 0.1
     assert learned >= 0.4, (learned, best)
+
+
+@pytest.mark.slow
+def test_offline_rl_settings_reach_the_run(playground_data, tmp_path):
+    """patience stops early, labels name the folders, transitions cuts the data, her.strategy
+    and relative_positions reach the buffer and the inputs."""
+    cee_us, random_run = playground_data
+    out = tmp_path / "orl"
+    run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent]",
+               f"datasets=[{cee_us},{random_run}]", "labels=[mine,theirs]", "transitions=30",
+               "her.strategy=none", "steps=200", "eval_every=20", "patience=1", *TINY,
+               f"output_dir={out}")
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["dataset"] for r in rows] == ["mine", "theirs"]
+    for r in rows:
+        assert r["transitions"] == 30 and r["her"] == "none"
+        # No evaluation beats the first one's (0 successes on these tiny runs): one more, then stop.
+        assert r["stopped_early"] and r["gradient_steps"] == 40
+    assert (out / "reach_agent" / "mine" / "policy.pt").is_file()
+    refused = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent]",
+                         f"datasets=[{cee_us}]", "relative_positions=true", *TINY,
+                         f"output_dir={tmp_path / 'x'}", check=False)
+    assert refused.returncode != 0 and "relative_positions" in refused.stderr
+    # A dataset that grew since the run started (its free play went on) is refused on resume.
+    record = json.loads((out / "datasets.json").read_text())
+    record["datasets"][str(cee_us)] += 40
+    (out / "datasets.json").write_text(json.dumps(record))
+    args = ("env=playground", "tasks=[reach_agent]", f"datasets=[{cee_us},{random_run}]",
+            "labels=[mine,theirs]", "transitions=30", "her.strategy=none", "steps=200",
+            "eval_every=20", "patience=1", *TINY, f"output_dir={out}")
+    grown = run_recipe("offline_rl.py", *args, check=False)
+    assert grown.returncode != 0 and "datasets have changed" in grown.stderr

@@ -9,5 +9,5 @@ from ceeus_torchrl.offline.data import (
            make_goal_buffer,
 )
 
-__all__ = ["CQLSettings", "CQLTrainer", "GoalObservation", "goal_transitions", "make_cql_loss",
-           "make_goal_buffer"]
+__all__ = ["CQLSettings", "CQLTrainer", "GoalObservation", "evaluate_policy", "goal_transitions",
+           "make_cql_loss", "make_goal_buffer"]

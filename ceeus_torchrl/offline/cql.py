@@ -12,13 +12,18 @@ Table S8a                   here
 ==========================  ==============================================
 initial temperature 1.0     ``alpha_init=1.0`` (SAC's entropy coefficient)
 temp learning rate 1e-4     ``temperature_lr``, the optimiser of ``log_alpha``
-conservative weight         ``min_q_weight`` (fixed: α learning rate 0.0,
-                            initial α 1.0, so no Lagrange tuning and the
-                            α threshold only shifts the loss)
+conservative weight w       ``min_q_weight = w / 2`` (fixed: α learning
+                            rate 0.0, initial α 1.0, so no Lagrange tuning
+                            and the α threshold only shifts the loss;
+                            CQLLoss sums the two critics' terms where
+                            d3rlpy averages them, so w / 2 gives d3rlpy's
+                            weight relative to the TD error)
 action samples 10           ``num_random=10``
 n_critics 2                 CQLLoss's two Q networks, min over both
-soft_q_backup No            ``deterministic_backup=True`` (no entropy term
-                            in the target)
+soft_q_backup No            ``deterministic_backup=True``: no entropy term
+                            in the target (d3rlpy also takes the policy's
+                            mean action there, CQLLoss a sample:
+                            docs/deviations.md D51)
 q_func_factory mean         a plain Q value; squared TD error (``l2``)
 ==========================  ==============================================
 
@@ -56,7 +61,8 @@ class CQLSettings:
         critic_lr: the Q networks' Adam learning rate.
         temperature_lr: the entropy temperature's Adam learning rate.
         initial_temperature: the entropy temperature's start.
-        conservative_weight: weight of CQL's conservative term (``min_q_weight``).
+        conservative_weight: weight of CQL's conservative term, averaged over the
+            two critics (d3rlpy's; ``min_q_weight`` is half of it).
         action_samples: actions sampled per state for the conservative term.
         hidden: width of the actor's and critics' hidden layers.
         layers: number of hidden layers.
@@ -128,7 +134,7 @@ def make_cql_loss(observation_dim: int, goal_dim: int, action_dim: int,
         in_keys=[OBSERVATION, DESIRED_GOAL, ACTION])
     loss = CQLLoss(
         actor, critic, loss_function="l2", alpha_init=settings.initial_temperature,
-        action_spec=spec, min_q_weight=settings.conservative_weight,
+        action_spec=spec, min_q_weight=settings.conservative_weight / 2,
         num_random=settings.action_samples, max_q_backup=False, deterministic_backup=True,
         with_lagrange=False, temperature=1.0)
     loss.make_value_estimator(gamma=settings.gamma)
