@@ -257,10 +257,11 @@ def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     import configs
     import offline_rl
     import stopping
-    from hydra import compose, initialize_config_dir
+    from test_recipe_config import (
+        _compose,  # other recipes' groups out of the ConfigStore
+    )
 
-    with initialize_config_dir(str(ROOT / "recipes" / "config" / "offline"), version_base="1.3"):
-        cfg = compose("offline_rl", overrides=[*overrides, f"output_dir={run_dir}"])
+    cfg = _compose("offline_rl", *overrides, f"output_dir={run_dir}")
     try:
         with stopping.StopSignals() as stop:
             offline_rl.offline_rl(configs.load(cfg), run_dir, stop)
