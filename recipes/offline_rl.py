@@ -201,19 +201,17 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
     utils.seed_everything(cfg.seed)
 
     # --------------------------------------------------- data, agent, real env
-    env_class = ENV_CLASSES[cfg.env]
-    probe = env_class(task=task, **dataset["env_kwargs"])
-    data = goal_transitions(dataset["transitions"][:size], task, probe=probe,
+    # The real env (the task's episode length) also gives the goal sampler its set-up constants.
+    base = ENV_CLASSES[cfg.env](task=task, device=device, **dataset["env_kwargs"])
+    length = base.max_episode_steps
+    data = goal_transitions(dataset["transitions"][:size], task, probe=base,
                             relative_positions=relative, rng=np.random.default_rng(cfg.seed))
-    length = task.episode_length(probe.num_objects)
-    probe.close()
     buffer = make_goal_buffer(data, task, strategy=cfg.her_strategy, replay_k=cfg.her.replay_k,
                               batch_size=cfg.cql.batch_size)
     loss = make_cql_loss(data[OBSERVATION].shape[-1], data[DESIRED_GOAL].shape[-1],
                          data["action"].shape[-1], cfg.cql, device=device)
     trainer = CQLTrainer(loss, cfg.cql)
     actor = loss.actor_network
-    base = env_class(task=task, max_episode_steps=length, device=device, **dataset["env_kwargs"])
     env = TransformedEnv(base, GoalObservation(task, relative))
     selection = episode_seeds(cfg.eval_seed, cfg.resolved("eval_episodes"))
 
