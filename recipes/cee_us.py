@@ -41,6 +41,7 @@ import sys
 import time
 from pathlib import Path
 
+import collection
 import configs
 import hydra
 import progress
@@ -120,7 +121,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
     if cfg.video:
         utils.require_rendering("video=true")
     if cfg.collector.name == "ray":
-        utils.require_ray()
+        collection.require_ray()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)
@@ -159,9 +160,9 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         # own envs and planners in their workers; here `env` is one env for the specs, the
         # metrics' constants and the video.
         task: FreePlayTask = get_task(cfg.env.name, "free_play")
-        env = utils.make_collection_env(cfg.env.name, device=device, seed=cfg.seed,
-                                        num_envs=cfg.env.num_envs if single else 1,
-                                        max_episode_steps=episode_length, **cfg.env.env_kwargs())
+        env = collection.make_collection_env(cfg.env.name, device=device, seed=cfg.seed,
+                                             num_envs=cfg.env.num_envs if single else 1,
+                                             max_episode_steps=episode_length, **cfg.env.env_kwargs())
         model = utils.make_world_model(cfg.model, env).to(device)
         trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
         # The ensemble's disagreement, or (intrinsic_reward=rnd) an RND module with its
@@ -196,7 +197,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         # The env and planner streams: the saved ones (an exact resume), else new ones.
         seed = cfg.seed
         if (iteration or rounds) and at.planner_state is None:
-            seed = utils.stream_seed(cfg.seed, iteration, rounds)
+            seed = collection.stream_seed(cfg.seed, iteration, rounds)
             env.set_seed(seed)
             planner.set_seed(seed)
         logger = utils.make_logger(cfg, run_dir, at.logger_state)
@@ -216,15 +217,15 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             stop.check()
 
         # policy=random is the baseline for the interaction metrics: same loop, no planning.
-        policy = utils.PlanningPolicy(planner, model, reward) if cfg.policy == "icem" else None
+        policy = collection.PlanningPolicy(planner, model, reward) if cfg.policy == "icem" else None
         remaining_rounds = (cfg.env.iterations - iteration) * rounds_per_iteration - rounds
         collector = None
         if remaining_rounds > 0:
             if single:
-                env.append_transform(utils.StepHook(after_env_step))
-            specs = None if single else utils.worker_specs(
+                env.append_transform(collection.StepHook(after_env_step))
+            specs = None if single else collection.worker_specs(
                 cfg, env, policy, seed=seed, device=device)
-            collector = utils.make_collector(
+            collector = collection.make_collector(
                 cfg, env=env if single else None, policy=policy, specs=specs, device=device,
                 frames_per_batch=round_steps, total_frames=remaining_rounds * round_steps)
         if at.planner_state is not None:  # after the collector, which calls the policy once
@@ -234,10 +235,10 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
     # envs and planner; a scaled-out run's live in its workers), the finished rounds.
     local = (env, planner) if single else (None, None)
     boundary = utils.rng_snapshot(*local)
-    stats = utils.CollectionStats(at.stats)
+    stats = collection.CollectionStats(at.stats)
     saved_at = (iteration, rounds) if resume_state is not None else None
     probe = utils.base_envs(env)[0]  # the metrics' env constants
-    fingerprint = None if policy is None else utils.weights_fingerprint(model, reward)
+    fingerprint = None if policy is None else collection.weights_fingerprint(model, reward)
     rounds_iter = iter(collector) if collector is not None else None
     try:
         while iteration < cfg.env.iterations:
@@ -249,7 +250,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                     data = next(rounds_iter)
                 seconds = time.perf_counter() - start
                 stats.add(data, seconds, cfg.collector.workers, fingerprint)
-                buffer.extend(utils.flat_transitions(data).cpu())
+                buffer.extend(collection.flat_transitions(data).cpu())
                 rounds += 1
                 bar.collected(len(buffer), data.numel(), seconds)
                 boundary = utils.rng_snapshot(*local)
@@ -275,9 +276,9 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             bar.trained_iteration(result.num_steps + (rnd_result.num_steps if rnd_result else 0),
                                   train_time)
             # Every worker plans the next iteration with the new weights and normalisers.
-            utils.push_weights(collector, policy)
+            collection.push_weights(collector, policy)
             planned_with = fingerprint
-            fingerprint = None if policy is None else utils.weights_fingerprint(model, reward)
+            fingerprint = None if policy is None else collection.weights_fingerprint(model, reward)
 
             # ------------------------------------------------------------- log
             collected = buffer[iteration * steps_per_iteration:(iteration + 1) * steps_per_iteration]
@@ -300,7 +301,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                 logger.log_scalar(name, value, step=iteration)
             log.info(progress.iteration_line(iteration, cfg.env.iterations, metrics,
                                              bar.remaining()))
-            iteration, rounds, stats = iteration + 1, 0, utils.CollectionStats()
+            iteration, rounds, stats = iteration + 1, 0, collection.CollectionStats()
             boundary = utils.rng_snapshot(*local)
             last = iteration == cfg.env.iterations
             if last or iteration % cfg.checkpoint_every == 0:
@@ -321,7 +322,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
     except stopping.StopRequested:
         bar.close()
         if collector is not None:
-            utils.shutdown_collector(collector)
+            collection.shutdown_collector(collector)
         if iteration == 0 and rounds == 0:
             log.info("stopped before the first round of episodes finished: nothing to save")
         else:
@@ -337,7 +338,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         raise SystemExit(stop.exit_status) from None
     bar.close()
     if collector is not None:
-        utils.shutdown_collector(collector)
+        collection.shutdown_collector(collector)
     log.info("finished %d iterations (%d env steps) in %s; env.iterations=N with this "
              "output_dir extends the run", iteration, len(buffer), run_dir)
 

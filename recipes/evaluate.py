@@ -31,6 +31,7 @@ import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import collection
 import configs
 import evaluation
 import hydra
@@ -56,11 +57,12 @@ def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig) ->
         finally:
             worker.close()
         return
-    utils.require_ray("evaluate.py with workers > 1")
+    collection.require_ray("evaluate.py with workers > 1")
     import ray
     from ray.util import ActorPool
 
-    ray.init(**utils.ray_init_config(cfg.ray, workers * cfg.worker_threads, cfg.worker_threads))
+    threads = cfg.worker_threads
+    ray.init(**collection.ray_init_config(cfg.ray, workers * threads, threads))
     try:
         actor = ray.remote(num_cpus=cfg.worker_threads)(evaluation.EpisodeWorker)
         pool = ActorPool([actor.remote(**worker_args) for _ in range(max(workers, 1))])

@@ -24,6 +24,7 @@ sys.path.insert(0, str(RECIPES))
 import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
 
 # isort: split
+import collection  # noqa: E402
 import configs  # noqa: E402
 from test_recipe_config import _load  # noqa: E402
 
@@ -43,14 +44,14 @@ def _cfg(*overrides: str) -> configs.FreePlayConfig:
 def _parts(cfg: configs.FreePlayConfig, num_envs: int):
     """The recipe's env, model, reward, planner and policy (as ``cee_us.py`` builds them)."""
     torch.manual_seed(cfg.seed)
-    env = utils.make_collection_env(cfg.env.name, device=CPU, seed=cfg.seed, num_envs=num_envs,
-                                    max_episode_steps=cfg.env.episode_length,
-                                    **cfg.env.env_kwargs())
+    env = collection.make_collection_env(cfg.env.name, device=CPU, seed=cfg.seed, num_envs=num_envs,
+                                         max_episode_steps=cfg.env.episode_length,
+                                         **cfg.env.env_kwargs())
     model = utils.make_world_model(cfg.model, env)
     reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
     planner = utils.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed,
                                  compile=False, matmul_dtype="float32")
-    return env, model, reward, planner, utils.PlanningPolicy(planner, model, reward)
+    return env, model, reward, planner, collection.PlanningPolicy(planner, model, reward)
 
 
 def _first_observation(env) -> torch.Tensor:
@@ -71,19 +72,19 @@ def test_num_envs_must_divide_the_episodes_of_an_iteration():
 
 def test_batched_envs_are_seeded_the_torchrl_way_distinct_and_deterministic():
     cfg = _cfg()
-    env = utils.make_collection_env("playground", device=CPU, seed=7, num_envs=3,
-                                    max_episode_steps=4, **cfg.env.env_kwargs())
-    seeds = utils.env_seeds(env, 7, 3)
+    env = collection.make_collection_env("playground", device=CPU, seed=7, num_envs=3,
+                                         max_episode_steps=4, **cfg.env.env_kwargs())
+    seeds = collection.env_seeds(env, 7, 3)
     assert seeds[0] == 7 and len(set(seeds)) == 3
     starts = _first_observation(env)
     # Env i starts like a one-env run seeded with TorchRL's i-th seed; env 0 like the K=1 run.
     for i, seed in enumerate(seeds):
-        alone = utils.make_collection_env("playground", device=CPU, seed=seed, num_envs=1,
-                                          max_episode_steps=4, **cfg.env.env_kwargs())
+        alone = collection.make_collection_env("playground", device=CPU, seed=seed, num_envs=1,
+                                               max_episode_steps=4, **cfg.env.env_kwargs())
         assert torch.equal(starts[i], _first_observation(alone)), i
     assert not torch.equal(starts[0], starts[1]) and not torch.equal(starts[1], starts[2])
-    again = utils.make_collection_env("playground", device=CPU, seed=7, num_envs=3,
-                                      max_episode_steps=4, **cfg.env.env_kwargs())
+    again = collection.make_collection_env("playground", device=CPU, seed=7, num_envs=3,
+                                           max_episode_steps=4, **cfg.env.env_kwargs())
     assert torch.equal(starts, _first_observation(again))
 
 
@@ -107,8 +108,8 @@ def k2_iteration():
     """One iteration of two episodes per env: K=2 envs, 4 episodes of 4 steps."""
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2")
     env, model, reward, planner, policy = _parts(cfg, num_envs=2)
-    collector = utils.make_collector(cfg, env=env, policy=policy, specs=None, device=CPU,
-                                     total_frames=16)
+    collector = collection.make_collector(cfg, env=env, policy=policy, specs=None, device=CPU,
+                                          total_frames=16)
     data = next(iter(collector))
     collector.shutdown()
     return cfg, env, model, reward, data
@@ -117,7 +118,7 @@ def k2_iteration():
 def test_k_envs_collect_independent_full_length_episodes(k2_iteration):
     cfg, env, model, reward, data = k2_iteration
     assert data.batch_size == (2, 8)  # [K, episodes per env * T]
-    flat = utils.flat_transitions(data)
+    flat = collection.flat_transitions(data)
     assert flat.batch_size == (16,) and "planning" not in flat.keys()
     # Episode-contiguous: env 0's two episodes, then env 1's, each full length.
     is_init = flat["is_init"].reshape(4, 4)
@@ -130,8 +131,8 @@ def test_k_envs_collect_independent_full_length_episodes(k2_iteration):
     assert len({tuple(s.flatten().tolist()) for s in starts}) == 4
     assert not torch.equal(data["objects", "observation"][0], data["objects", "observation"][1])
     # Env 0's first episode starts where the one-env run (seed cfg.seed) starts.
-    alone = utils.make_collection_env("playground", device=CPU, seed=cfg.seed, num_envs=1,
-                                      max_episode_steps=4, **cfg.env.env_kwargs())
+    alone = collection.make_collection_env("playground", device=CPU, seed=cfg.seed, num_envs=1,
+                                           max_episode_steps=4, **cfg.env.env_kwargs())
     assert torch.equal(starts[0], _first_observation(alone))
 
 
@@ -140,11 +141,11 @@ def test_k_env_data_feed_metrics_training_and_heldout_loss(k2_iteration):
     task = get_task("playground", "free_play")
     probe = utils.base_envs(env)[0]
     batched = task.interaction_metrics(probe, data)
-    assert batched == task.interaction_metrics(probe, utils.flat_transitions(data))
-    stats = utils.planning_metrics(data, 1, utils.weights_fingerprint(model, reward))
+    assert batched == task.interaction_metrics(probe, collection.flat_transitions(data))
+    stats = collection.planning_metrics(data, 1, collection.weights_fingerprint(model, reward))
     assert stats["collector/stale_weight_steps"] == 0 and stats["time/planning"] > 0
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(16))
-    buffer.extend(utils.flat_transitions(data))
+    buffer.extend(collection.flat_transitions(data))
     heldout = task.heldout_episodes(1, 10, max_episode_steps=4, **cfg.env.env_kwargs())
     trainer = utils.make_trainer(cfg.model.train, model, seed=0)
     losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
@@ -160,30 +161,46 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     """
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2", f"collector={collector_name}")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = utils.worker_specs(cfg, env, policy, seed=cfg.seed, device=CPU)
+    specs = collection.worker_specs(cfg, env, policy, seed=cfg.seed, device=CPU)
     steps = cfg.env.episodes_per_iteration * cfg.env.episode_length
-    collector = utils.make_collector(cfg, env=None, policy=policy, specs=specs, device=CPU,
-                                     total_frames=iterations * steps)
+    collector = collection.make_collector(cfg, env=None, policy=policy, specs=specs, device=CPU,
+                                          total_frames=iterations * steps)
     trainer = utils.make_trainer(cfg.model.train, model, seed=0)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(iterations * steps))
     out = {"specs": specs, "iterations": []}
-    pushed = utils.weights_fingerprint(model, reward)
+    pushed = collection.weights_fingerprint(model, reward)
     try:
         for data in collector:
             out["iterations"].append({
                 "pushed": pushed, "batch": tuple(data.batch_size),
                 "fingerprints": data["planning", "fingerprint"].reshape(2, -1).clone(),
                 "starts": data["objects", "observation"][:, :, 0].clone(),
-                "stale": utils.planning_metrics(data, 2, pushed)["collector/stale_weight_steps"],
+                "stale": collection.planning_metrics(
+                    data, 2, pushed)["collector/stale_weight_steps"],
             })
-            buffer.extend(utils.flat_transitions(data))
+            buffer.extend(collection.flat_transitions(data))
             trainer.fit(buffer)
-            utils.push_weights(collector, policy)
-            pushed = utils.weights_fingerprint(model, reward)
+            collection.push_weights(collector, policy)
+            pushed = collection.weights_fingerprint(model, reward)
     finally:
-        utils.shutdown_collector(collector)
-    out["seeds"] = utils.env_seeds(env, cfg.seed, 4)
+        collection.shutdown_collector(collector)
+    out["seeds"] = collection.env_seeds(env, cfg.seed, 4)
     return out
+
+
+def test_local_workers_wait_for_weights_as_long_as_the_recipe_says(monkeypatch):
+    """A worker's weight queue waits WEIGHT_WAIT_S, not TorchRL's 10 s (a busy machine)."""
+    import queue
+    import time
+
+    transport = collection.PatientWeightSync().create_transport(queue=queue.Queue())
+    assert transport.timeout == collection.WEIGHT_WAIT_S > 10
+    monkeypatch.setattr(collection, "WEIGHT_WAIT_S", 0.2)
+    transport = collection.PatientWeightSync().create_transport(queue=queue.Queue())
+    start = time.perf_counter()
+    with pytest.raises(queue.Empty):
+        transport.receive_weights()
+    assert time.perf_counter() - start >= 0.2
 
 
 def _check_scaled_out(out: dict) -> None:
@@ -262,9 +279,10 @@ def test_collector_ray_without_ray_fails_at_start_up_naming_the_install(tmp_path
 def test_worker_specs_carry_the_trainers_weights_and_one_thread():
     cfg = _cfg("collector=multisync")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = utils.worker_specs(cfg, env, policy, seed=3, device=CPU)
+    specs = collection.worker_specs(cfg, env, policy, seed=3, device=CPU)
     assert [s.threads for s in specs] == [1, 1]
-    policy = utils.worker_policy(dataclasses.replace(specs[1], threads=torch.get_num_threads()))
-    assert utils.weights_fingerprint(policy.model, policy.reward) == utils.weights_fingerprint(
-        model, reward)
+    policy = collection.worker_policy(
+        dataclasses.replace(specs[1], threads=torch.get_num_threads()))
+    fingerprint = collection.weights_fingerprint
+    assert fingerprint(policy.model, policy.reward) == fingerprint(model, reward)
     assert policy.planner._seed == 3 + cfg.env.num_envs

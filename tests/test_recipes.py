@@ -264,6 +264,8 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
     assert all(h["collector/stale_weight_steps"] == 0 for h in state["history"])
     # The weights each iteration planned with are the trainer's after the previous one.
     sys.path.insert(0, str(ROOT / "recipes"))
+    import collection  # noqa: PLC0415
+
     from ceeus_torchrl.models import load_world_model  # noqa: PLC0415
 
     import utils  # noqa: PLC0415
@@ -272,7 +274,7 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
         model = load_world_model(run / "checkpoints" / f"model_iter_{i:04d}.pt")
         reward = utils.make_intrinsic_reward(
             utils.configs.DisagreementSection(space="normalized"), model, env=None)
-        assert state["history"][i]["weights_fingerprint"] == utils.weights_fingerprint(
+        assert state["history"][i]["weights_fingerprint"] == collection.weights_fingerprint(
             model, reward), i
     assert len({h["weights_fingerprint"] for h in state["history"]}) == 3
     # The resumed workers drew new streams (the resumed iteration does not replay iteration 0).

@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
 
 # isort: split
+import collection  # noqa: E402
 from test_long_runs import assert_same_run, final_state, run_in_process, sigint_on_call  # noqa: E402
 from test_recipe_config import _load  # noqa: E402
 
@@ -77,17 +78,18 @@ def test_workers_plan_with_the_trainers_rnd_weights():
     reward.obs_rms.update(torch.randn(50, reward.obs_rms.mean.shape[-1]))  # not the initial stats
     planner = utils.make_planner(cfg.planner.icem(), env, model, reward, seed=0, compile=False,
                                  matmul_dtype="float32")
-    policy = utils.PlanningPolicy(planner, model, reward)
-    specs = utils.worker_specs(cfg, env, policy, seed=0, device=CPU)
-    worker = utils.worker_policy(dataclasses.replace(specs[0], threads=torch.get_num_threads()))
+    policy = collection.PlanningPolicy(planner, model, reward)
+    specs = collection.worker_specs(cfg, env, policy, seed=0, device=CPU)
+    worker = collection.worker_policy(
+        dataclasses.replace(specs[0], threads=torch.get_num_threads()))
     assert isinstance(worker.reward, RNDReward)
-    assert utils.weights_fingerprint(worker.model, worker.reward) == utils.weights_fingerprint(
-        model, reward)
+    fingerprint = collection.weights_fingerprint
+    assert fingerprint(worker.model, worker.reward) == fingerprint(model, reward)
     # The fingerprint sees the RND: a change of its predictor changes it.
-    before = utils.weights_fingerprint(model, reward)
+    before = collection.weights_fingerprint(model, reward)
     with torch.no_grad():
         reward.predictor[0].bias.add_(1.0)
-    assert utils.weights_fingerprint(model, reward) != before
+    assert collection.weights_fingerprint(model, reward) != before
 
 
 # ------------------------------------------------------------------ recipe
