@@ -41,6 +41,7 @@ from ceeus_torchrl.models.presets import (
 __all__ = [
     "EnsembleTrainer",
     "TrainResult",
+    "TrainerState",
     "Transitions",
     "read_transitions",
 ]
@@ -187,7 +188,53 @@ class TrainResult:
     num_steps: int
 
 
-class EnsembleTrainer:
+class TrainerState:
+    """Saving and restoring a trainer: optimiser, shuffling generator, counters, hyperparameters.
+
+    For a trainer with ``optimizer``, ``generator`` (a ``torch.Generator``),
+    ``seen`` (transitions trained on so far), ``total_steps`` and ``hparams``
+    attributes; the state is plain tensors, dicts and numbers, so
+    ``torch.load(weights_only=True)`` reads it. The weights are not in it
+    (they are the module's own ``state_dict``).
+
+    Examples:
+        >>> import torch
+        >>> class Tiny(TrainerState):
+        ...     def __init__(self):
+        ...         self.optimizer = torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=0.1)
+        ...         self.generator, self.seen, self.total_steps, self.hparams = torch.Generator(), 3, 7, {}
+        >>> a, b = Tiny(), Tiny()
+        >>> b.seen = b.total_steps = 0
+        >>> b.load_state_dict(a.state_dict())
+        >>> b.seen, b.total_steps
+        (3, 7)
+    """
+
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    seen: int
+    total_steps: int
+    hparams: dict[str, Any]
+
+    def state_dict(self) -> dict[str, Any]:
+        """Optimiser state, shuffling generator, counters and hyperparameters."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "seen": int(self.seen),
+            "total_steps": int(self.total_steps),
+            "hparams": dict(self.hparams),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.seen = int(state["seen"])
+        self.total_steps = int(state.get("total_steps", 0))
+
+
+class EnsembleTrainer(TrainerState):
     """Trains an ensemble transition model on all real data, as CEE-US does.
 
     Each :meth:`fit` call first updates the normalisers with the data not seen
@@ -557,21 +604,8 @@ class EnsembleTrainer:
         )
 
     # ---------------------------------------------------------- persistence
-    def state_dict(self) -> dict[str, Any]:
-        """Optimiser state, shuffling generator, counters and hyperparameters."""
-        return {
-            "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-            "seen": int(self.seen),
-            "total_steps": int(self.total_steps),
-            "hparams": dict(self.hparams),
-        }
-
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned."""
-        self.optimizer.load_state_dict(state["optimizer"])
+        super().load_state_dict(state)
         for group in self.optimizer.param_groups:  # the saved state's trainer may differ
             group["fused"], group["foreach"] = (True, None) if self.compiled else (None, None)
-        self.generator.set_state(state["generator"])
-        self.seen = int(state["seen"])
-        self.total_steps = int(state.get("total_steps", 0))

@@ -40,9 +40,7 @@ nothing):
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -54,7 +52,7 @@ from torchrl.objectives import RNDLoss
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
 from ceeus_torchrl.models.loss import _transition_entry
-from ceeus_torchrl.models.training import transitions_tensordict
+from ceeus_torchrl.models.training import TrainerState, transitions_tensordict
 
 __all__ = ["RNDFitResult", "RNDReward", "RNDTrainer"]
 
@@ -318,7 +316,7 @@ class RNDFitResult:
     num_steps: int
 
 
-class RNDTrainer:
+class RNDTrainer(TrainerState):
     """Trains an :class:`RNDReward` on all real transitions, as the original does every iteration.
 
     Each :meth:`fit` call
@@ -510,22 +508,5 @@ class RNDTrainer:
         self.seen = n
         return RNDFitResult(loss=epoch_loss.cpu(), num_steps=steps)
 
-    # ---------------------------------------------------------- persistence
-    def state_dict(self) -> dict[str, Any]:
-        """Optimiser state, shuffling generator, counters and hyperparameters
-        (plain tensors, dicts and numbers: ``torch.load(weights_only=True)`` reads it)."""
-        return {
-            "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-            "seen": int(self.seen),
-            "total_steps": int(self.total_steps),
-            "hparams": dict(self.hparams),
-        }
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore what :meth:`state_dict` returned (the module's weights and statistics
-        are restored with ``rnd.load_state_dict``)."""
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.generator.set_state(state["generator"])
-        self.seen = int(state["seen"])
-        self.total_steps = int(state.get("total_steps", 0))
+    # persistence: TrainerState's state_dict / load_state_dict (the module's weights and
+    # statistics are restored with ``rnd.load_state_dict``).
