@@ -133,8 +133,9 @@ SLIDE_HANDLE_OFFSET = (0.0, -0.11, 0.0)
 
 
 def _offset(objects: torch.Tensor, index: int, offset: tuple[float, float, float]) -> torch.Tensor:
-    shift = torch.tensor(offset, dtype=objects.dtype, device=objects.device)
-    return objects[..., index, POS] + shift
+    # Python floats, not a tensor made per call: no host-to-device copy in the planner's step.
+    pos = objects[..., index, POS]
+    return torch.stack([pos[..., i] + offset[i] for i in range(3)], dim=-1)
 
 
 def drawer_handle(objects: torch.Tensor) -> torch.Tensor:
