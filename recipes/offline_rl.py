@@ -220,11 +220,13 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
     state = {"step": 0, "loss_sums": {}, "loss_steps": 0, "history": [], "best": None,
              "best_actor": None, "stale": 0, "stopped_early": False}
     checkpoint = out / "checkpoint.pt"
+    logger_state = None
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, trainer)
+        logger_state = state.pop("logger", None)  # the same logger goes on (a W&B run too)
         utils.truncate_csv_logs(out / "logs", state["step"] + 1)
         log.info("%s on %s: resuming at gradient step %d", task_name, dataset["label"], state["step"])
-    logger = utils.make_logger(cfg, out)
+    logger = utils.make_logger(cfg, out, logger_state)
 
     # ------------------------------------------------------------- train
     bar = tqdm(total=steps, initial=state["step"], desc=f"CQL {task_name} / {dataset['label']}",
@@ -257,12 +259,12 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
                 state["stopped_early"] = (cfg.patience is not None and state["stale"] >= cfg.patience
                                           and state["step"] < steps)
                 bar.set_postfix(success=f"{success:.2f}", best=f"{state['best']['success']:.2f}")
-                save_checkpoint(checkpoint, trainer, state)
+                save_checkpoint(checkpoint, trainer, state, utils.logger_state(logger, cfg.logger))
             stop.check()
     except stopping.StopRequested:
         bar.close()
         env.close()
-        save_checkpoint(checkpoint, trainer, state)
+        save_checkpoint(checkpoint, trainer, state, utils.logger_state(logger, cfg.logger))
         log.info("%s on %s: saved gradient step %d", task_name, dataset["label"], state["step"])
         raise
     bar.close()
@@ -307,12 +309,14 @@ def safe_name(label: str) -> str:
     return re.sub(r"[^\w.-]+", "_", label).strip("_") or "dataset"
 
 
-def save_checkpoint(path: Path, trainer: CQLTrainer, state: dict[str, Any]) -> None:
-    """Everything an exact resume needs, written atomically."""
+def save_checkpoint(path: Path, trainer: CQLTrainer, state: dict[str, Any],
+                    logger_state: dict[str, Any] | None) -> None:
+    """Everything an exact resume needs (and the logger's state), written atomically."""
     # CQLLoss samples on the loss's device: on CUDA the CUDA generators matter too.
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
     atomic_torch_save({"format": CHECKPOINT_FORMAT, **state, "trainer": trainer.state_dict(),
-                       "torch_rng": torch.get_rng_state(), "cuda_rng": cuda}, path)
+                       "torch_rng": torch.get_rng_state(), "cuda_rng": cuda,
+                       "logger": logger_state}, path)
 
 
 def load_checkpoint(path: Path, trainer: CQLTrainer) -> dict[str, Any]:

@@ -130,8 +130,19 @@ def require_rendering(what: str) -> None:
 
 
 def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | None = None):
-    """The TorchRL logger of ``cfg.logger``, writing under ``run_dir/logs``."""
+    """The TorchRL logger of ``cfg.logger``, writing under ``run_dir/logs``.
+
+    ``state_dict`` (a resumed run's :func:`logger_state`) continues the same
+    logger: its counters, and for W&B the same run; the state of another kind
+    of logger is ignored. Its saved directory is replaced by ``run_dir``, so a
+    run directory that was moved logs where it is now.
+    """
     from torchrl.record.loggers import get_logger
+
+    if state_dict is not None and state_dict.get("kind", cfg.logger) != cfg.logger:
+        state_dict = None  # another kind of logger named on resume: it starts afresh
+    if state_dict is not None:
+        state_dict = {**state_dict, "log_dir": os.path.abspath(run_dir)}
 
     if cfg.logger == "wandb":  # the W&B run is named after the run directory
         return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,
@@ -139,6 +150,13 @@ def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | N
                                                                "mode": cfg.wandb.mode})
     return get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs",
                       state_dict=state_dict)
+
+
+def logger_state(logger, kind: str) -> dict[str, Any] | None:
+    """What a checkpoint keeps of the TorchRL logger of kind ``kind`` (for :func:`make_logger`)."""
+    if logger is None or not hasattr(logger, "state_dict"):
+        return None
+    return {"kind": kind, **logger.state_dict()}
 
 
 def seed_everything(seed: int) -> None:
@@ -380,7 +398,7 @@ def save_checkpoint(run_dir: Path, iteration: int, *, config: configs.FreePlayCo
         "reward": {} if reward is None else reward.state_dict(),
         "rnd_trainer": None if rnd_trainer is None else rnd_trainer.state_dict(),
         "rng": rng,
-        "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
+        "logger": logger_state(logger, config.logger),
     }
     atomic_torch_save(state, tmp / "state.pt")
     buffer.dumps(tmp / "buffer")

@@ -440,3 +440,23 @@ def test_resume_refuses_group_options_that_change_the_run(command_line, named):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
+    """The saved logger state goes on in the run's current directory; another kind starts anew."""
+    cfg = _new_run("env=playground", "budget=smoke")
+    first = utils.make_logger(cfg, tmp_path / "old")
+    first.log_scalar("train/loss", 1.0, step=0)
+    saved = utils.logger_state(first, cfg.logger)
+    assert saved["kind"] == "csv"
+    moved = tmp_path / "moved"
+    again = utils.make_logger(cfg, moved, saved)
+    again.log_scalar("train/loss", 0.5, step=1)
+    assert (moved / "logs" / "scalars" / "train" / "loss.csv").is_file()
+    first.flush()
+    assert "0.5" not in (tmp_path / "old" / "logs" / "scalars" / "train" / "loss.csv").read_text()
+    # A W&B state given to a CSV run (the logger changed on resume) is not applied to it.
+    other = {**saved, "kind": "wandb", "exp_name": "somewhere_else"}
+    fresh = utils.make_logger(cfg, tmp_path / "third", other)
+    fresh.log_scalar("train/loss", 2.0, step=0)
+    assert (tmp_path / "third" / "logs" / "scalars" / "train" / "loss.csv").is_file()
