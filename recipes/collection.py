@@ -38,7 +38,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Transform
-from torchrl.weight_update import MPTransport, MultiProcessWeightSyncScheme
+from torchrl.weight_update import MultiProcessWeightSyncScheme
 
 if TYPE_CHECKING:
     from torchrl.collectors import BaseCollector
@@ -78,8 +78,6 @@ def _free_play_env(env: str, device: torch.device, max_episode_steps: int,
     # Unseeded: SerialEnv.set_seed seeds it (a picklable factory, not a lambda).
     return make_env(env, "free_play", device=device, seed=None,
                     max_episode_steps=max_episode_steps, **env_kwargs).base_env
-
-
 
 
 def env_seeds(env: EnvBase, seed: int, count: int) -> list[int]:
@@ -234,17 +232,26 @@ WEIGHT_WAIT_S = 120.0
 
 
 class PatientWeightSync(MultiProcessWeightSyncScheme):
-    """TorchRL's queue-based weight sync whose workers wait :data:`WEIGHT_WAIT_S` for weights.
+    """TorchRL's queue-based weight sync whose workers wait ``wait_s`` seconds for weights.
 
     A worker blocks on its weight queue while it starts and after each
-    "receive" instruction; with TorchRL's 10 s a worker that starts while
-    the machine is busy (the trainer, other runs, a test suite) gave up
-    before the first weights arrived and the run failed at start-up.
+    "receive" instruction. TorchRL's scheme builds the worker's
+    ``MPTransport`` with its 10 s default, and a worker that started while
+    the machine was busy (the trainer, other runs, a test suite) gave up
+    before the first weights arrived: the run failed at start-up. ``wait_s``
+    travels with the scheme into the worker (it is pickled with it).
+
+    Args:
+        wait_s: seconds a worker waits for weights.
     """
 
-    def create_transport(self, **kwargs: Any) -> MPTransport:
-        return MPTransport(weight_queue=kwargs.get("queue"), ack_queue=None,
-                           timeout=WEIGHT_WAIT_S)
+    def __init__(self, wait_s: float = WEIGHT_WAIT_S) -> None:
+        super().__init__()
+        self.wait_s = float(wait_s)
+
+    def _init_on_receiver_impl(self, **kwargs: Any) -> None:
+        super()._init_on_receiver_impl(**kwargs)
+        self._receiver_transport.timeout = self.wait_s
 
 
 def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
@@ -336,8 +343,6 @@ def flat_transitions(data: TensorDictBase) -> TensorDictBase:
     data = data.exclude("collector", PLANNING_KEY)
     data.names = None  # collectors name the time dim; the buffer does not
     return data.reshape(-1)
-
-
 
 
 PLANNING_KEY = "planning"

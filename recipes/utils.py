@@ -139,7 +139,7 @@ def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | N
     """
     from torchrl.record.loggers import get_logger
 
-    if state_dict is not None and state_dict.get("kind", cfg.logger) != cfg.logger:
+    if state_dict is not None and saved_logger_kind(state_dict) != cfg.logger:
         state_dict = None  # another kind of logger named on resume: it starts afresh
     if state_dict is not None:
         state_dict = {**state_dict, "log_dir": os.path.abspath(run_dir)}
@@ -157,6 +157,15 @@ def logger_state(logger, kind: str) -> dict[str, Any] | None:
     if logger is None or not hasattr(logger, "state_dict"):
         return None
     return {"kind": kind, **logger.state_dict()}
+
+
+def saved_logger_kind(state: Mapping[str, Any]) -> str:
+    """The kind of logger a saved state belongs to (states saved before :func:`logger_state`
+    named it are told apart by what TorchRL keeps for each kind)."""
+    if "kind" in state:
+        return state["kind"]
+    local = state.get("local", {})
+    return "wandb" if "id" in local else "csv" if "scalars" in local else "tensorboard"
 
 
 def seed_everything(seed: int) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,6 +166,8 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     steps = cfg.env.episodes_per_iteration * cfg.env.episode_length
     collector = collection.make_collector(cfg, env=None, policy=policy, specs=specs, device=CPU,
                                           total_frames=iterations * steps)
+    if collector_name == "multisync":  # its workers wait long enough for the weights
+        assert isinstance(collector._weight_sync_schemes["policy"], collection.PatientWeightSync)
     trainer = utils.make_trainer(cfg.model.train, model, seed=0)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(iterations * steps))
     out = {"specs": specs, "iterations": []}
@@ -188,19 +191,28 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     return out
 
 
-def test_local_workers_wait_for_weights_as_long_as_the_recipe_says(monkeypatch):
-    """A worker's weight queue waits WEIGHT_WAIT_S, not TorchRL's 10 s (a busy machine)."""
+def test_local_workers_wait_for_weights_as_long_as_the_recipe_says():
+    """A worker's weight queue waits ``wait_s`` (pickled into the worker), not TorchRL's 10 s."""
+    import pickle
     import queue
     import time
 
-    transport = collection.PatientWeightSync().create_transport(queue=queue.Queue())
-    assert transport.timeout == collection.WEIGHT_WAIT_S > 10
-    monkeypatch.setattr(collection, "WEIGHT_WAIT_S", 0.2)
-    transport = collection.PatientWeightSync().create_transport(queue=queue.Queue())
+    assert collection.PatientWeightSync().wait_s == collection.WEIGHT_WAIT_S > 10
+    scheme = pickle.loads(pickle.dumps(collection.PatientWeightSync(wait_s=0.2)))
+    assert scheme.wait_s == 0.2
+    model = torch.nn.Linear(2, 2)
+    scheme.init_on_sender(model_id="policy", weights=TensorDict.from_module(model),
+                          devices=[torch.device("cpu")])
+    # What TorchRL runs in the worker: the transport it builds there is the one that waits.
+    scheme.init_on_receiver(model_id="policy", worker_idx=0, model=torch.nn.Linear(2, 2))
     start = time.perf_counter()
-    with pytest.raises(queue.Empty):
-        transport.receive_weights()
-    assert time.perf_counter() - start >= 0.2
+    try:
+        with pytest.raises(queue.Empty):
+            scheme._receiver_transport.receive_weights()
+        waited = time.perf_counter() - start
+    finally:
+        scheme.shutdown()
+    assert 0.2 <= waited < 5
 
 
 def _check_scaled_out(out: dict) -> None:

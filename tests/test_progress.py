@@ -14,7 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import progress  # noqa: E402
 
 
-@pytest.mark.parametrize("name", ["progress", "stopping", "utils", "video", "configs", "evaluation"])
+@pytest.mark.parametrize("name", ["progress", "stopping", "utils", "collection", "video", "configs",
+                                  "evaluation"])
 def test_recipe_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0

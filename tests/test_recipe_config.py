@@ -438,9 +438,6 @@ def test_resume_refuses_group_options_that_change_the_run(command_line, named):
         _resume(saved, *command_line, "output_dir=x")
 
 
-if __name__ == "__main__":
-    pytest.main([__file__])
-
 
 def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
     """The saved logger state goes on in the run's current directory; another kind starts anew."""
@@ -460,3 +457,18 @@ def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
     fresh = utils.make_logger(cfg, tmp_path / "third", other)
     fresh.log_scalar("train/loss", 2.0, step=0)
     assert (tmp_path / "third" / "logs" / "scalars" / "train" / "loss.csv").is_file()
+    # States saved before they named their kind resume too (a CSV state is not given to W&B).
+    untagged = {k: v for k, v in saved.items() if k != "kind"}
+    assert utils.make_logger(cfg, tmp_path / "fourth", untagged).log_dir == str(tmp_path / "fourth")
+    wandb_cfg = dataclasses.replace(cfg, logger="wandb")
+    assert utils.saved_logger_kind(untagged) == "csv" != wandb_cfg.logger
+    # TensorBoard resumes in run_dir/logs (its saved log_dir already ends in logs/).
+    pytest.importorskip("tensorboard")
+    tb_cfg = dataclasses.replace(cfg, logger="tensorboard")
+    board = utils.make_logger(tb_cfg, tmp_path / "tb")
+    resumed = utils.make_logger(tb_cfg, tmp_path / "tb", utils.logger_state(board, "tensorboard"))
+    assert Path(resumed.log_dir) == Path(board.log_dir) == tmp_path / "tb" / "logs"
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])

@@ -189,7 +189,10 @@ class TrainResult:
 
 
 class TrainerState:
-    """Saving and restoring a trainer: optimiser, shuffling generator, counters, hyperparameters.
+    """Saving and restoring a trainer: optimiser, shuffling generator and counters.
+
+    The saved state also records the trainer's hyperparameters (``hparams``,
+    for the record: they are not restored).
 
     For a trainer with ``optimizer``, ``generator`` (a ``torch.Generator``),
     ``seen`` (transitions trained on so far), ``total_steps`` and ``hparams``
