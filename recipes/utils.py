@@ -139,10 +139,12 @@ def make_logger(cfg: configs.FreePlayConfig, run_dir: Path, state_dict: dict | N
     """
     from torchrl.record.loggers import get_logger
 
-    if state_dict is not None and saved_logger_kind(state_dict) != cfg.logger:
-        state_dict = None  # another kind of logger named on resume: it starts afresh
     if state_dict is not None:
-        state_dict = {**state_dict, "log_dir": os.path.abspath(run_dir)}
+        if saved_logger_kind(state_dict) == cfg.logger:  # TorchRL's own keys only
+            state_dict = {k: v for k, v in state_dict.items() if k != "kind"}
+            state_dict["log_dir"] = os.path.abspath(run_dir)  # where the run is now
+        else:
+            state_dict = None  # another kind of logger named on resume starts afresh
 
     if cfg.logger == "wandb":  # the W&B run is named after the run directory
         return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,

@@ -460,8 +460,7 @@ def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
     # States saved before they named their kind resume too (a CSV state is not given to W&B).
     untagged = {k: v for k, v in saved.items() if k != "kind"}
     assert utils.make_logger(cfg, tmp_path / "fourth", untagged).log_dir == str(tmp_path / "fourth")
-    wandb_cfg = dataclasses.replace(cfg, logger="wandb")
-    assert utils.saved_logger_kind(untagged) == "csv" != wandb_cfg.logger
+    assert utils.saved_logger_kind(untagged) == "csv"
     # TensorBoard resumes in run_dir/logs (its saved log_dir already ends in logs/).
     pytest.importorskip("tensorboard")
     tb_cfg = dataclasses.replace(cfg, logger="tensorboard")
