@@ -24,7 +24,12 @@ ACTION = "action"
 SUCCESS = "success"
 """Fraction of objects solved at this step, ``[*B, 1]`` float."""
 
+SIM_STATE = "sim_state"
+"""The simulator's full integration state (MuJoCo's ``mjSTATE_INTEGRATION``), ``[*B, S]``
+float64; only in the observation of an env built with ``observe_sim_state=True``
+(:class:`~ceeus_torchrl.envs.GroundTruthModelEnv` plans from it)."""
+
 REWARD_PER_MEMBER = "reward_per_member"
 """Per-member rewards ``[*B, E, 1]``, written by the model env when the reward module keeps E."""
 
-__all__ = ["ACTION", "REWARD_PER_MEMBER", "AGENT_OBS", "OBJECTS_GOAL", "OBJECTS_OBS", "OBJECTS_STATIC", "SUCCESS"]
+__all__ = ["ACTION", "REWARD_PER_MEMBER", "AGENT_OBS", "SIM_STATE", "OBJECTS_GOAL", "OBJECTS_OBS", "OBJECTS_STATIC", "SUCCESS"]

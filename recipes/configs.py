@@ -37,7 +37,7 @@ from ceeus_torchrl.planners.icem import MATMUL_DTYPES
 from ceeus_torchrl.rewards import RNDReward, RNDTrainer
 from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
 from ceeus_torchrl.tasks import Task, get_task, task_names
-from ceeus_torchrl.tasks.base import FreePlayTask
+from ceeus_torchrl.tasks.base import ENVS, FreePlayTask
 from ceeus_torchrl.tasks.desk import NUM_ENTITIES
 
 
@@ -471,7 +471,9 @@ class TaskSection:
 class ZeroShotConfig(RecipeConfig):
     """``zero_shot.py``: the task group sets the task, its planner, object count and seed."""
 
-    checkpoint: str = MISSING  # a free-play run directory or a checkpoint file
+    # learned: the world model of checkpoint; ground_truth: the env's own simulator
+    model: str = "learned"
+    checkpoint: str | None = None  # a free-play run directory or a checkpoint file
     env: str = "${task.env}"  # must be the task's env
     task: TaskSection = MISSING
     num_objects: int = MISSING  # blocks in CONSTRUCTION, objects in PLAYGROUND
@@ -487,6 +489,16 @@ class ZeroShotConfig(RecipeConfig):
         _require(self, low <= self.num_objects <= high, "num_objects",
                  f"in {low}..{high}" if low < high else f"{low} in {self.env}")
         _at_least(self, 1, "episodes")
+        _one_of(self, "model", ("learned", "ground_truth"))
+        if self.model == "learned":
+            _require(self, self.checkpoint is not None, "checkpoint",
+                     "a free-play run directory, a checkpoint file or pretrained:NAME "
+                     "(or set model=ground_truth)")
+        else:
+            _require(self, self.checkpoint is None, "checkpoint",
+                     "unset with model=ground_truth (the simulator is the model)")
+            _require(self.planner, self.planner.matmul_dtype == "float32", "matmul_dtype",
+                     "float32 with model=ground_truth (the simulator has no GEMMs)")
 
     def task_spec(self) -> TaskSpec:
         """The task, object count and forms to play."""
@@ -564,6 +576,7 @@ class EvaluateConfig:
 
     runs: list[str] = MISSING
     tasks: list[str] = MISSING
+    env: str | None = None  # the runs' env; needed when runs=[ground_truth] alone
     iterations: list[int] | None = None
     episodes: int = 100
     episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)
@@ -589,6 +602,8 @@ class EvaluateConfig:
             _at_least(self, 1, "episode_length")
         _at_least(self, 1, "workers")
         _one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
+        if self.env is not None:
+            _one_of(self, "env", ENVS)
 
     @property
     def planner_settings(self) -> dict[str, Any]:

@@ -26,10 +26,17 @@ from typing import Any
 import configs
 import torch
 from configs import TaskSpec, method_name
+from torchrl.envs.utils import step_mdp
 
-from ceeus_torchrl.metrics import episode_score
+from ceeus_torchrl.metrics import episode_score, score_is_final
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.tasks import get_task
+
+
+GROUND_TRUTH = "ground_truth"
+"""The run entry (and zero_shot.py's ``model=``) that plans with the simulator as the model."""
+GROUND_TRUTH_METHOD = "simulator as model"
+"""Its method name in the tables."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +103,7 @@ class EpisodeWorker:
         self.planner = dict(planner)
         self.compile, self.matmul_dtype = compile, matmul_dtype
         self.device = torch.device(device)
+        self.threads = threads
         self._models: dict[str, torch.nn.Module] = {}
         self._players: dict[tuple, tuple] = {}
 
@@ -107,6 +115,26 @@ class EpisodeWorker:
             self._models[checkpoint] = load_world_model(
                 checkpoint, map_location=self.device, env=spec.env, num_objects=spec.num_objects)
         return self._models[checkpoint]
+
+    def _simulator_player(self, spec: TaskSpec, steps: int):
+        """The env and a planner whose world model is the env's own simulator."""
+        from ceeus_torchrl.envs import GroundTruthModelEnv
+        from ceeus_torchrl.planners import ICEMPlanner
+        from ceeus_torchrl.rewards import TaskReward
+
+        import utils
+
+        key = (GROUND_TRUTH, spec, steps)
+        if key not in self._players:
+            env = utils.make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
+                                 max_episode_steps=steps, observe_sim_state=True,
+                                 **spec.env_kwargs())
+            reward = TaskReward.from_env(env, member_mean=False)
+            model_env = GroundTruthModelEnv(env, reward, threads=self.threads or 1)
+            planner = ICEMPlanner(model_env, task_planner(spec, self.planner), seed=0,
+                                  compile=False)
+            self._players[key] = (None, env, planner, GROUND_TRUTH)
+        return key
 
     def _player(self, model: torch.nn.Module, spec: TaskSpec, steps: int):
         from ceeus_torchrl.models import build_world_model
@@ -130,21 +158,35 @@ class EpisodeWorker:
 
     def play(self, episode: Episode, callback=None) -> dict[str, Any]:
         """Play one episode; its result row (``score`` and the episode's identity)."""
-        model = self.model(episode.checkpoint, episode.spec)
-        key = self._player(model, episode.spec, episode.steps)
+        if episode.checkpoint == GROUND_TRUTH:
+            key = self._simulator_player(episode.spec, episode.steps)
+        else:
+            key = self._player(self.model(episode.checkpoint, episode.spec), episode.spec,
+                               episode.steps)
         net, env, planner, loaded = self._players[key]
         if loaded != episode.checkpoint:  # this planner's model gets the checkpoint's weights
+            model = self.model(episode.checkpoint, episode.spec)
             net.load_state_dict(model.state_dict())
             self._players[key] = (net, env, planner, episode.checkpoint)
         env.set_seed(episode.seed)
         planner.set_seed(episode.seed)
         planner.reset_plan()
-        with torch.no_grad():
-            rollout = env.rollout(episode.steps, planner, break_when_any_done=False,
-                                  callback=callback)
         scoring = get_task(episode.spec.env, episode.spec.task).scoring
-        score = episode_score(rollout["next", "success"].cpu(), scoring).item()
-        return {**result_identity(episode), "score": score}
+        successes = []
+        with torch.no_grad():
+            td = env.reset()
+            for _ in range(episode.steps):
+                td = env.step(planner(td))
+                successes.append(td["next", "success"].reshape(()).cpu())
+                if callback is not None:
+                    callback(env, td)
+                # A max or sustained score of 1.0 is the episode's score whatever follows:
+                # the rest of the episode is not played (the same score, sooner).
+                if score_is_final(torch.stack(successes), scoring):
+                    break
+                td = step_mdp(td)
+        score = episode_score(torch.stack(successes), scoring).item()
+        return {**result_identity(episode), "score": score, "steps_played": len(successes)}
 
     def play_many(self, episodes: Sequence[Episode]) -> list[dict[str, Any]]:
         """Play several episodes in order (one Ray task for a chunk of them)."""
@@ -182,11 +224,15 @@ def describe_run(spec: str) -> dict[str, Any]:
     """A free-play run's method, seed and checkpoints, read from its directory.
 
     ``spec`` may also be a checkpoint file or ``pretrained:NAME``: one
-    checkpoint, the method named after it. ``fixed_objects`` is the one
+    checkpoint, the method named after it; or ``ground_truth``: the simulator
+    itself as the model (no checkpoint, no env of its own). ``fixed_objects`` is the one
     object count a model handles (the MLP baseline's), else ``None``.
     """
     from ceeus_torchrl.models import checkpoint, checkpoint_path, read_checkpoint
 
+    if spec == GROUND_TRUTH:  # the simulator of whichever env the other runs (or env=) name
+        return {"run": GROUND_TRUTH, "seed": None, "method": GROUND_TRUTH_METHOD,
+                "checkpoints": {None: GROUND_TRUTH}, "env": None, "fixed_objects": None}
     path = Path(spec)
     if path.is_dir() and (path / "config.yaml").is_file():
         from omegaconf import OmegaConf
@@ -240,7 +286,7 @@ def episodes_for(runs: Iterable[Mapping[str, Any]], specs: Sequence[TaskSpec], *
         else:
             specs_run = list(specs)
         chosen = run["checkpoints"]
-        if iterations is not None:
+        if iterations is not None and run["run"] != GROUND_TRUTH:  # the simulator has none
             missing = sorted(set(iterations) - set(chosen))
             if missing:
                 raise ValueError(f"{run['run']}: no checkpoint of iteration(s) {missing} "

@@ -10,6 +10,7 @@ from the library's registry (``--cfg job`` prints them).
     python recipes/zero_shot.py env=construction task=stack checkpoint=RUN_DIR
     python recipes/zero_shot.py env=playground task=push checkpoint=RUN_DIR num_objects=6
     python recipes/zero_shot.py env=playground task=push checkpoint=pretrained:playground
+    python recipes/zero_shot.py task=stack model=ground_truth episodes=5  # the simulator plans
 """
 
 from __future__ import annotations
@@ -60,18 +61,22 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     # The episodes: episode e has seed cfg.seed + e, as in evaluate.py.
     spec = cfg.task_spec()
     steps = cfg.task.episode_length or task.episode_length(cfg.num_objects)
-    try:  # a missing or corrupt file, a model of the other env, an MLP asked for a new count
-        path = checkpoint_path(cfg.checkpoint)
-        worker = evaluation.EpisodeWorker(
-            dataclasses.asdict(cfg.planner.icem()),
-            compile=cfg.planner.compile, matmul_dtype=cfg.planner.matmul_dtype,
-            device=str(device), threads=cfg.num_threads)
-        model = worker.model(str(path), spec)
-    except ValueError as err:
-        raise utils.ConfigError(f"checkpoint error: {err}") from None
+    worker = evaluation.EpisodeWorker(
+        dataclasses.asdict(cfg.planner.icem()),
+        compile=cfg.planner.compile, matmul_dtype=cfg.planner.matmul_dtype,
+        device=str(device), threads=cfg.num_threads)
+    if cfg.model == "ground_truth":  # the simulator itself plans (threads: cfg.num_threads)
+        checkpoint, method, iteration = (evaluation.GROUND_TRUTH,
+                                         evaluation.GROUND_TRUTH_METHOD, None)
+    else:
+        try:  # a missing or corrupt file, a model of the other env, an MLP asked for a new count
+            checkpoint = str(checkpoint_path(cfg.checkpoint))
+            model = worker.model(checkpoint, spec)
+        except ValueError as err:
+            raise utils.ConfigError(f"checkpoint error: {err}") from None
+        method, iteration = model.config["class"], model.checkpoint_extra.get("iteration")
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
-    episodes = [evaluation.Episode(str(path), model.config["class"], str(path), None,
-                                   model.checkpoint_extra.get("iteration"), spec, e,
+    episodes = [evaluation.Episode(checkpoint, method, checkpoint, None, iteration, spec, e,
                                    cfg.seed + e, steps) for e in range(cfg.episodes)]
 
     frames = []
@@ -90,8 +95,7 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
         "env": cfg.env, "task": cfg.task.name, "num_objects": cfg.num_objects,
         "episode_length": steps, "reward_form": cfg.task.reward_form,
         "success_form": cfg.task.success_form, "planner_profile": cfg.planner.profile,
-        "model": model.config["class"], "checkpoint": str(path),
-        "checkpoint_iteration": model.checkpoint_extra.get("iteration"),
+        "model": method, "checkpoint": checkpoint, "checkpoint_iteration": iteration,
         "episodes": len(scores), "seeds": [e.seed for e in episodes],
         "scoring": task.scoring, "success_mean": mean, "success_stderr": stderr,
         "scores": scores,
@@ -100,7 +104,7 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     table = (
         "| env | task | objects | model | episodes | success (mean ± s.e.) |\n"
         "|---|---|---|---|---|---|\n"
-        f"| {cfg.env} | {cfg.task.name} | {cfg.num_objects} | {model.config['class']} "
+        f"| {cfg.env} | {cfg.task.name} | {cfg.num_objects} | {method} "
         f"| {len(scores)} | {mean:.3f} ± {stderr:.3f} |\n"
     )
     (out_dir / "results.md").write_text(table)

@@ -214,3 +214,77 @@ def test_evaluate_construction_two_tasks(tmp_path: Path):
     assert {r["reward_form"] for r in rows} == {"original"}
     table = (out / "results.md").read_text()
     assert "| flip | 3 |" in table and "| stack | 2 |" in table
+
+
+@pytest.mark.slow
+def test_the_simulator_as_model_beside_a_run_and_in_zero_shot(runs: dict[str, Path],
+                                                                tmp_path: Path):
+    """``ground_truth`` is a run entry of its own; zero_shot.py model=ground_truth scores alike."""
+    out = tmp_path / "ev"
+    recipe("evaluate.py", f"runs=[ground_truth,{runs['gnn0']}]", "tasks=[push:2]",
+           "iterations=[2]", "episodes=2", f"output_dir={out}", *TINY)
+    rows = read_rows(out)
+    simulator = [r for r in rows if r["run"] == evaluation.GROUND_TRUTH]
+    assert [r["method"] for r in simulator] == [evaluation.GROUND_TRUTH_METHOD] * 2
+    assert "| simulator as model |" in (out / "results.md").read_text().replace(
+        "| task | objects | CEE-US ", "|")
+    zs = tmp_path / "zs"
+    recipe("zero_shot.py", "task=push", "num_objects=2", "episodes=2", "model=ground_truth",
+           "task.episode_length=6", f"output_dir={zs}",
+           *[o for o in TINY if o.startswith("planner.")])
+    result = json.loads((zs / "results.json").read_text())
+    assert result["scores"] == [r["score"] for r in simulator]
+    assert result["model"] == evaluation.GROUND_TRUTH_METHOD
+
+
+@pytest.mark.parametrize("script, overrides, message", [
+    ("evaluate.py", ["runs=[ground_truth]", "tasks=[push]"], "name its env with env="),
+    ("evaluate.py", ["runs=[ground_truth]", "env=moon", "tasks=[push]"], "EvaluateConfig.env"),
+    ("zero_shot.py", ["task=push", "model=ground_truth", "checkpoint=pretrained:playground"],
+     "checkpoint must be unset with model=ground_truth"),
+    ("zero_shot.py", ["task=push"], "or set model=ground_truth"),
+    ("zero_shot.py", ["task=push", "model=ground_truth", "planner.matmul_dtype=bfloat16"],
+     "float32 with model=ground_truth"),
+])
+def test_bad_simulator_settings_fail_in_one_line(tmp_path: Path, script: str,
+                                                 overrides: list[str], message: str):
+    proc = recipe(script, f"output_dir={tmp_path / 'out'}", *overrides, check=False)
+    assert proc.returncode != 0
+    assert message in proc.stderr.strip().splitlines()[-1], proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_episode_whose_score_is_settled_stops_early():
+    """Stacking is scored by its maximum: once solved, the rest cannot change the score."""
+    import torch
+
+    from ceeus_torchrl.metrics import score_is_final
+
+    assert score_is_final(torch.tensor([0.0, 1.0, 0.0]), "max")
+    assert not score_is_final(torch.tensor([0.0, 0.5]), "max")
+    assert not score_is_final(torch.ones(5), "sustained")  # held 5 steps, needs more than 5
+    assert score_is_final(torch.ones(6), "sustained")
+    assert not score_is_final(torch.ones(3), "final")
+    # A worker that plays a two-block stack whose blocks already stand stacked stops at once.
+    worker = evaluation.EpisodeWorker({"planning_horizon": 2, "num_samples": 4, "num_elites": 2,
+                                       "iterations": 1}, compile=False, matmul_dtype="float32")
+    spec = evaluation.parse_task("construction", "stack:2", "published")
+    episode = evaluation.Episode(evaluation.GROUND_TRUTH, "sim", evaluation.GROUND_TRUTH, None,
+                                 None, spec, 0, 0, 30)
+    key = worker._simulator_player(spec, 30)
+    env = worker._players[key][1]
+
+    solved = {"n": 0}
+    original_step = env.step
+
+    def step_solved(td):  # the env reports success 1.0 from the third step on
+        out = original_step(td)
+        solved["n"] += 1
+        if solved["n"] >= 3:
+            out["next", "success"] = torch.ones_like(out["next", "success"])
+        return out
+
+    env.step = step_solved
+    row = worker.play(episode)
+    worker.close()
+    assert row["score"] == 1.0 and row["steps_played"] == 3

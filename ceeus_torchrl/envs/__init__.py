@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ceeus_torchrl.envs.construction import ConstructionEnv
+from ceeus_torchrl.envs.ground_truth import GroundTruthModelEnv, SimulatorTransition
 from ceeus_torchrl.envs.model_based import (
     REWARD_PER_MEMBER,
     ObjectCentricModelEnv,
@@ -19,7 +20,9 @@ __all__: list[str] = [
     "ENV_CLASSES",
     "REWARD_PER_MEMBER",
     "ConstructionEnv",
+    "GroundTruthModelEnv",
     "ObjectCentricModelEnv",
     "PlaygroundEnv",
     "RoboDeskEnv",
+    "SimulatorTransition",
 ]

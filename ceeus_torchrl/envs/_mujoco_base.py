@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ceeus_torchrl.keys import SUCCESS
+from ceeus_torchrl.keys import SIM_STATE, SUCCESS
 from ceeus_torchrl.tasks import Task
 
 OVERVIEW_CAMERA = "overview"
@@ -207,7 +207,16 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         success_form: one of ``task.success_forms``.
         stable_steps: for sustained-success tasks, the consecutive steps
             success must have held for (the original's ``stable_T`` = 5).
+        observe_sim_state: add the simulator's full state (``"sim_state"``,
+            :data:`~ceeus_torchrl.keys.SIM_STATE`) to every observation, for
+            planning with the simulator itself as the world model
+            (:class:`~ceeus_torchrl.envs.GroundTruthModelEnv`).
     """
+
+    SIM_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+    """What ``"sim_state"`` holds: everything ``mj_step`` reads (time, qpos, qvel,
+    act, solver warm start, controls, mocap poses, ...), so that a step from a
+    restored state equals the step of the env it was read from."""
 
     batch_locked = True
     agent_dim: int
@@ -226,6 +235,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         reward_form: str = "paper",
         success_form: str = "paper",
         stable_steps: int = 5,
+        observe_sim_state: bool = False,
     ) -> None:
         name = type(self).__name__
         if reward_form not in task.reward_forms:
@@ -251,6 +261,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         self.reward_form = reward_form
         self.success_form = success_form
         self.stable_steps = int(stable_steps)
+        self.observe_sim_state = bool(observe_sim_state)
         self.stable_count = 0
         self._task_constants: dict = {}
         self._task_context: dict = {}
@@ -328,6 +339,10 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
             objects=Composite(objects, shape=(n,)),
             success=Bounded(0.0, 1.0, (1,), dtype=torch.float32),
         )
+        if self.observe_sim_state:
+            self.observation_spec[SIM_STATE] = Unbounded(
+                (self.sim_state_size,), dtype=torch.float64
+            )
         self.action_spec = Bounded(-1.0, 1.0, (self.action_dim,), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
         self.done_spec = Composite(
@@ -369,7 +384,50 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
             batch_size=[],
             device=self.device,
         )
+        if self.observe_sim_state:
+            td.set(SIM_STATE, torch.as_tensor(self.get_sim_state(), device=self.device))
         return td, tensors
+
+    # ------------------------------------------------------- simulator state
+    @property
+    def sim_state_size(self) -> int:
+        """Length of :meth:`get_sim_state`'s vector."""
+        return int(mujoco.mj_stateSize(self.model, self.SIM_STATE_SPEC))
+
+    def get_sim_state(self) -> np.ndarray:
+        """The simulator's full state (:attr:`SIM_STATE_SPEC`), float64 ``[S]``."""
+        state = np.empty(self.sim_state_size)
+        mujoco.mj_getState(self.model, self.data, state, self.SIM_STATE_SPEC)
+        return state
+
+    def set_sim_state(self, state: np.ndarray) -> None:
+        """Write a state of :meth:`get_sim_state` into the simulator.
+
+        Recomputes the derived quantities (``mj_forward``: positions, velocities
+        of sites and bodies), which the next step and observation read. Only the
+        simulator changes: call :meth:`sync_task_state` for the task's bookkeeping.
+        """
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.sim_state_size,):
+            raise ValueError(
+                f"{type(self).__name__}.set_sim_state: expected a state of shape "
+                f"({self.sim_state_size},), got {state.shape}"
+            )
+        mujoco.mj_setState(self.model, self.data, state, self.SIM_STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    def physics_twin(self) -> ObjectCentricMujocoEnv:
+        """A copy that shares this env's model and steps its own ``MjData``.
+
+        Its :meth:`_simulate` and :meth:`_observation` are this env's code on
+        its own data, so states written with :meth:`set_sim_state` advance
+        exactly as this env would advance them, and this env is left alone.
+        """
+        twin = copy.copy(self)
+        twin.data = mujoco.MjData(self.model)
+        twin._velocity_buffer = np.zeros(6)
+        twin._renderer = None
+        return twin
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # Restoring this state and resetting again reproduces the latest reset

@@ -145,6 +145,8 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             :data:`SIMPLE_REACH_RADIUS` around Fetch's shoulder and to z >= 0.4;
             no arm-link collisions; a box palm). Same observation and action.
         device: device of the returned tensors.
+        observe_sim_state: add the simulator's full state (``"sim_state"``) to
+            the observation, for :class:`~ceeus_torchrl.envs.GroundTruthModelEnv`.
 
     Attributes:
         initial_gripper_pos: grip-site position after the one-time setup (the
@@ -187,6 +189,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         disable_base_contacts: bool = False,
         backend: str = "fetch",
         device: torch.device | str | None = None,
+        observe_sim_state: bool = False,
     ) -> None:
         try:
             valid = (
@@ -216,6 +219,7 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             reward_form=reward_form,
             success_form=success_form,
             stable_steps=stable_steps,
+            observe_sim_state=observe_sim_state,
         )
         self.backend = backend
         self.n_substeps = N_SUBSTEPS

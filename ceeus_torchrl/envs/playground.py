@@ -261,6 +261,8 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         success_form: ``"paper"`` or ``"original"``; see the task.
         sort_objects: sort ``objects`` into the canonical type order.
         device: device of the returned tensors.
+        observe_sim_state: add the simulator's full state (``"sim_state"``) to
+            the observation, for :class:`~ceeus_torchrl.envs.GroundTruthModelEnv`.
 
     Rendering: :meth:`render` shows the ``"overview"`` camera by default
     (:func:`arena_camera`: the whole arena, 640 x 480); the ``"top"`` and
@@ -294,6 +296,7 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         success_form: str = "paper",
         sort_objects: bool = True,
         device: torch.device | str | None = None,
+        observe_sim_state: bool = False,
     ) -> None:
         if isinstance(objects, str):
             objects = (objects,)
@@ -322,6 +325,7 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
             device=device,
             reward_form=reward_form,
             success_form=success_form,
+            observe_sim_state=observe_sim_state,
         )
         self.n_substeps = N_SUBSTEPS
         self.xml = playground_xml(self.object_types)

@@ -156,6 +156,8 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         reward_form: one of the task's ``reward_forms``.
         success_form: one of the task's ``success_forms``.
         device: device of the returned tensors.
+        observe_sim_state: add the simulator's full state (``"sim_state"``) to
+            the observation, for :class:`~ceeus_torchrl.envs.GroundTruthModelEnv`.
 
     Attributes:
         physics: the ``dm_control.mujoco.Physics`` of the scene.
@@ -188,6 +190,7 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         reward_form: str = "paper",
         success_form: str = "paper",
         device: torch.device | str | None = None,
+        observe_sim_state: bool = False,
     ) -> None:
         task_def = get_task("robodesk", task) if isinstance(task, str) else task
         if task_def.env != "robodesk":
@@ -201,6 +204,7 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
             reward_form=reward_form,
             success_form=success_form,
             stable_steps=0,
+            observe_sim_state=observe_sim_state,
         )
         self.n_substeps = N_SUBSTEPS
         spec = _build_spec()
@@ -309,6 +313,11 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         self.data.mocap_quat[self._mocap_id] = self.data.xquat[self._link7]
         self.initial_positions = self._entity_positions()
         self._sample_goal()
+
+    def physics_twin(self) -> RoboDeskEnv:
+        twin = super().physics_twin()
+        twin.physics = None  # the dm_control Physics wraps this env's data, not the twin's
+        return twin
 
     def _simulate(self, action: np.ndarray) -> None:
         m, d = self.model, self.data

@@ -20,7 +20,7 @@ from ceeus_torchrl.metrics.prediction_error import (
     heldout_state_error,
     multistep_prediction_error,
 )
-from ceeus_torchrl.metrics.success import episode_score
+from ceeus_torchrl.metrics.success import episode_score, score_is_final
 
 __all__ = [
     "HELDOUT_ERROR_KEYS",
@@ -35,5 +35,6 @@ __all__ = [
     "multistep_prediction_error",
     "playground_interaction_metrics",
     "robodesk_interaction_metrics",
+    "score_is_final",
     "uniform_random_episodes",
 ]

@@ -62,4 +62,24 @@ def episode_score(
     raise ValueError(f"unknown scoring {scoring!r}; expected one of 'final', 'sustained', 'max'")
 
 
-__all__ = ["EpisodeScoring", "episode_score"]
+def score_is_final(
+    success: torch.Tensor, scoring: EpisodeScoring, *, stable_steps: int = 5
+) -> bool:
+    """Whether no later step can change the score of an episode's steps so far.
+
+    A ``"max"`` or ``"sustained"`` score never falls as an episode goes on, so
+    once it is 1.0 the rest of the episode cannot change it; a ``"final"``
+    score is known only at the last step. An evaluation may stop such an
+    episode early and report the same score.
+
+    Examples:
+        >>> import torch
+        >>> score_is_final(torch.tensor([0.0, 1.0]), "max"), score_is_final(torch.ones(2), "final")
+        (True, False)
+    """
+    if scoring == "final":
+        return False
+    return bool(episode_score(success, scoring, stable_steps=stable_steps) >= 1.0)
+
+
+__all__ = ["EpisodeScoring", "episode_score", "score_is_final"]

@@ -196,7 +196,8 @@ class ICEMPlanner(MPCPlannerBase):
             self.register_buffer(name, value, persistent=False)
 
         if compile is None:
-            compile = self._device.type == "cuda" and self.fast_path
+            compile = (self._device.type == "cuda" and self.fast_path
+                       and getattr(env, "compilable", True))
         elif compile and not self.fast_path:
             # Asked for, not possible: say so once, here, rather than ignore it.
             warn_compile_fallback(
@@ -204,6 +205,14 @@ class ICEMPlanner(MPCPlannerBase):
                 f"{type(env).__name__} does not implement ImaginationEnv (e.g. "
                 "ObjectCentricModelEnv), so candidates are rolled out with "
                 "env.rollout, which has no step to compile",
+                stacklevel=2,
+            )
+            compile = False
+        elif compile and not getattr(env, "compilable", True):
+            warn_compile_fallback(
+                "ICEMPlanner",
+                f"{type(env).__name__} steps a simulator outside torch, so there is nothing "
+                "to compile",
                 stacklevel=2,
             )
             compile = False
