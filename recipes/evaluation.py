@@ -32,7 +32,6 @@ from ceeus_torchrl.metrics import episode_score, score_is_final
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.tasks import get_task
 
-
 GROUND_TRUTH = "ground_truth"
 """The run entry (and zero_shot.py's ``model=``) that plans with the simulator as the model."""
 GROUND_TRUTH_METHOD = "simulator as model"
