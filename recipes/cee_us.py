@@ -56,6 +56,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ceeus_torchrl.analysis import heatmaps
 from ceeus_torchrl.analysis.plots import plot_free_play
+from ceeus_torchrl.explorers import make_scripted_explorer
 from ceeus_torchrl.metrics import heldout_state_error
 from ceeus_torchrl.tasks import get_task
 from ceeus_torchrl.tasks.base import FreePlayTask
@@ -216,8 +217,13 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             bar.step(envs)
             stop.check()
 
-        # policy=random is the baseline for the interaction metrics: same loop, no planning.
-        policy = collection.PlanningPolicy(planner, model, reward) if cfg.policy == "icem" else None
+        # policy=random is the baseline for the interaction metrics, policy=scripted the
+        # env's scripted explorer (interaction-rich data): the same loop, no planning.
+        if cfg.policy == "icem":
+            policy = collection.PlanningPolicy(planner, model, reward)
+        else:
+            policy = make_scripted_explorer(cfg.env.name) if cfg.policy == "scripted" else None
+        planning = isinstance(policy, collection.PlanningPolicy)
         remaining_rounds = (cfg.env.iterations - iteration) * rounds_per_iteration - rounds
         collector = None
         if remaining_rounds > 0:
@@ -238,7 +244,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
     stats = collection.CollectionStats(at.stats)
     saved_at = (iteration, rounds) if resume_state is not None else None
     probe = utils.base_envs(env)[0]  # the metrics' env constants
-    fingerprint = None if policy is None else collection.weights_fingerprint(model, reward)
+    fingerprint = collection.weights_fingerprint(model, reward) if planning else None
     rounds_iter = iter(collector) if collector is not None else None
     try:
         while iteration < cfg.env.iterations:
@@ -278,7 +284,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             # Every worker plans the next iteration with the new weights and normalisers.
             collection.push_weights(collector, policy)
             planned_with = fingerprint
-            fingerprint = None if policy is None else collection.weights_fingerprint(model, reward)
+            fingerprint = collection.weights_fingerprint(model, reward) if planning else None
 
             # ------------------------------------------------------------- log
             collected = buffer[iteration * steps_per_iteration:(iteration + 1) * steps_per_iteration]

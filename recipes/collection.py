@@ -170,6 +170,14 @@ def worker_policy(spec: WorkerSpec) -> PlanningPolicy:
     return policy
 
 
+def worker_explorer(spec: WorkerSpec) -> TensorDictModuleBase:
+    """A worker's scripted explorer (``policy=scripted``), seeded by the worker's torch generator."""
+    from ceeus_torchrl.explorers import make_scripted_explorer
+
+    torch.set_num_threads(spec.threads)
+    return make_scripted_explorer(spec.env)
+
+
 def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, policy: PlanningPolicy | None,
                  *, seed: int, device: torch.device) -> list[WorkerSpec]:
     """One :class:`WorkerSpec` per worker: distinct, deterministic env and planner seeds.
@@ -270,7 +278,8 @@ def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
     spec. Scaled-out workers build their own env and planner
     (:func:`worker_env`, :func:`worker_policy`) with the spec's threads; the
     trainer's weights reach them with :func:`push_weights`. ``policy=None``
-    collects with TorchRL's ``RandomPolicy``.
+    collects with TorchRL's ``RandomPolicy``; a scripted explorer (``policy=scripted``)
+    is built in each worker by :func:`worker_explorer`, with no weights to send.
     """
     from torchrl.collectors import Collector, MultiSyncCollector, RandomPolicy
 
@@ -280,16 +289,20 @@ def make_collector(cfg: configs.FreePlayConfig, *, env: EnvBase | None,
         return Collector(env, policy if policy is not None else RandomPolicy(env.full_action_spec),
                          frames_per_batch=frames, total_frames=total_frames, device=device)
     envs = [functools.partial(worker_env, spec) for spec in specs]
-    factories = (None if policy is None
-                 else [functools.partial(worker_policy, spec) for spec in specs])
+    # Workers build their own policy: the planner (icem) or the scripted explorer; none
+    # for policy=random (TorchRL's RandomPolicy).
+    planning = isinstance(policy, PlanningPolicy)
+    factories = (None if policy is None else
+                 [functools.partial(worker_policy if planning else worker_explorer, spec)
+                  for spec in specs])
     if name == "multisync":
         return MultiSyncCollector(
-            envs, policy=policy, policy_factory=factories, frames_per_batch=frames,
+            envs, policy=policy if planning else None, policy_factory=factories,
+            frames_per_batch=frames,
             total_frames=total_frames, cat_results="stack",
             num_threads=cfg.num_threads, num_sub_threads=cfg.collector.worker_threads,
             # Copies through queues, applied in each worker on acknowledgement.
-            weight_sync_schemes=None if policy is None else {
-                "policy": PatientWeightSync()},
+            weight_sync_schemes={"policy": PatientWeightSync()} if planning else None,
         )
     require_ray()
     from torchrl.collectors.distributed import RayCollector
@@ -319,7 +332,7 @@ def push_weights(collector: BaseCollector, policy: PlanningPolicy | None) -> Non
     """
     from torchrl.collectors import Collector
 
-    if policy is None or isinstance(collector, Collector):
+    if not isinstance(policy, PlanningPolicy) or isinstance(collector, Collector):
         return
     collector.update_policy_weights_(TensorDict.from_module(policy).data)
 

@@ -360,11 +360,13 @@ def method_name(policy: str, model: str, intrinsic_reward: str = "disagreement")
     Examples:
         >>> method_name("icem", "gnn"), method_name("icem", "mlp"), method_name("random", "gnn")
         ('CEE-US', 'MLP + iCEM', 'random exploration (GNN)')
+        >>> method_name("scripted", "gnn")
+        'scripted exploration (GNN)'
         >>> method_name("icem", "gnn", "rnd"), method_name("icem", "mlp", "rnd")
         ('GNN + RND', 'MLP + RND')
     """
-    if policy == "random":
-        return f"random exploration ({model.upper()})"
+    if policy in ("random", "scripted"):
+        return f"{policy} exploration ({model.upper()})"
     if intrinsic_reward == "rnd":
         return f"{model.upper()} + RND"
     return "CEE-US" if model == "gnn" else f"{model.upper()} + iCEM"
@@ -377,7 +379,9 @@ class FreePlayConfig(RecipeConfig):
 
     env: Any = MISSING
     model: Any = MISSING
-    policy: str = "icem"  # icem (CEE-US) | random (a baseline for the interaction metrics)
+    # icem (CEE-US) | random (a baseline for the interaction metrics) | scripted (the env's
+    # noisy scripted explorer, ceeus_torchrl.explorers: data rich in object interactions)
+    policy: str = "icem"
     # auto: continue the run in output_dir if it holds one; true: require one; false: refuse
     # one; latest: continue the newest run of this env and model next to output_dir
     resume: bool | str = "auto"
@@ -400,7 +404,13 @@ class FreePlayConfig(RecipeConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _one_of(self, "policy", ("icem", "random"))
+        _one_of(self, "policy", ("icem", "random", "scripted"))
+        if self.policy == "scripted":
+            from ceeus_torchrl.explorers import SCRIPTED_EXPLORERS
+
+            _require(self, self.env.name in SCRIPTED_EXPLORERS, "policy",
+                     f"icem or random with env={self.env.name}: only "
+                     f"{', '.join(SCRIPTED_EXPLORERS)} have a scripted explorer")
         _one_of(self, "resume", ("auto", True, False, "latest"))
         _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
         _one_of(self, "wall_check", ("position", "original"))

@@ -31,13 +31,17 @@ the arm's posture rather than the commanded quaternion. What each one does:
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 import torch
 
 from ceeus_torchrl.envs import RoboDeskEnv
+from ceeus_torchrl.envs.robodesk import POSITION_SCALE
+from ceeus_torchrl.explorers import DeskExplorer
+from ceeus_torchrl.explorers.base import Waypoint, WaypointExplorer
+from ceeus_torchrl.explorers.robodesk import open_drawer, open_slide, press_button
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_GOAL, OBJECTS_OBS, SUCCESS
 from ceeus_torchrl.metrics import episode_score
 from ceeus_torchrl.tasks import desk, get_task
@@ -329,10 +333,8 @@ def test_reward_in_the_env_is_the_task_reward() -> None:
 
 
 # ------------------------------------------------ scripted controllers
-_DRAWER_BAR = np.array([0.0, -0.36, 0.01])
-"""The drawer handle's bar (the capsule at ``0 -.36 .01`` in desk.xml) relative to the drawer body."""
-_WRIST_DETOUR = np.array([0.25, 0.5, 0.9])
-"""Going here first turns the wrist over, so that the hand can reach close to the base."""
+# The drawer, door and button controllers are the scripted explorer's skills
+# (ceeus_torchrl.explorers.robodesk), repeated without noise.
 
 
 def _observation(td) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -344,80 +346,38 @@ def _observation(td) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
-class _Waypoints:
-    """Drive the end effector through waypoints with a proportional law.
+class _Skill(WaypointExplorer):
+    """One skill of the explorer, again and again, with no noise; ``policy(td)`` -> action."""
 
-    Each waypoint is ``(target(agent, objects) -> xyz, tolerance, max_steps)``;
-    the controller moves on once the end effector is within ``tolerance`` of
-    the target, or after ``max_steps``. The last one is held.
-    The action is ``a[:3] = clip((target - ee) / 0.02, -1, 1)`` (0.02 m is
-    the action's scale), closed fingers and ``a[3:7] = 0``.
-    """
+    hand, step_scale, action = desk.EE_POS, POSITION_SCALE, DeskExplorer.action
 
-    def __init__(self, waypoints: list[tuple[Any, float, int]]) -> None:
-        self.waypoints = waypoints
-        self.index = 0
-        self.steps = 0
+    def __init__(self, make_plan: Callable[[], list[Waypoint]]) -> None:
+        super().__init__(action_dim=desk.ACTION_DIM, noise_std=0.0)
+        self.make_plan = make_plan
 
-    def target(self, agent: np.ndarray, objects: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        while True:
-            fn, tol, max_steps = self.waypoints[self.index]
-            target = np.asarray(fn(agent, objects), dtype=np.float64)
-            last = self.index == len(self.waypoints) - 1
-            if last or (np.linalg.norm(agent[desk.EE_POS] - target) >= tol and self.steps < max_steps):
-                self.steps += 1
-                return target
-            self.index += 1
-            self.steps = 0
+    def plan(self, state, rng, objects) -> list[Waypoint]:
+        return self.make_plan()
 
     def __call__(self, td) -> torch.Tensor:
-        agent, objects, goal = _observation(td)
-        return _action(agent, self.target(agent, objects, goal))
+        return self.forward(td.clone()).get(ACTION)
 
 
 def _action(agent: np.ndarray, target: np.ndarray) -> torch.Tensor:
     action = np.zeros(8)
-    action[:3] = np.clip((target - agent[desk.EE_POS]) / 0.02, -1.0, 1.0)
+    action[:3] = np.clip((target - agent[desk.EE_POS]) / POSITION_SCALE, -1.0, 1.0)
     return torch.as_tensor(action, dtype=torch.float32)  # a[7] = 0: fingers closed
 
 
-def _drawer_controller() -> _Waypoints:
-    def bar(objects: np.ndarray) -> np.ndarray:
-        return objects[desk.DRAWER, desk.POS] + _DRAWER_BAR
-
-    return _Waypoints(
-        [
-            (lambda agent, objects: _WRIST_DETOUR, 0.04, 40),
-            (lambda agent, objects: bar(objects) + [0.03, 0.045, 0.09], 0.02, 40),  # above, behind the bar
-            (lambda agent, objects: bar(objects) + [0.03, 0.045, 0.0], 0.015, 30),  # down behind it
-            (lambda agent, objects: bar(objects) + [0.03, -0.1, 0.0], 0.0, 0),  # pull
-        ]
-    )
+def _drawer_controller() -> _Skill:
+    return _Skill(lambda: open_drawer(pull_steps=60))
 
 
-def _slide_controller() -> _Waypoints:
-    def handle(objects: np.ndarray) -> np.ndarray:
-        return objects[desk.SLIDE, desk.POS] + np.array(desk.SLIDE_HANDLE_OFFSET)
-
-    return _Waypoints(
-        [
-            (lambda agent, objects: handle(objects) + [-0.07, -0.08, 0.0], 0.03, 60),  # in front, left
-            (lambda agent, objects: handle(objects) + [-0.05, 0.0, 0.0], 0.015, 40),  # left of the bar
-            (lambda agent, objects: handle(objects) + [0.1, 0.0, 0.0], 0.0, 0),  # push right
-        ]
-    )
+def _slide_controller() -> _Skill:
+    return _Skill(lambda: open_slide(push_steps=80))
 
 
-def _button_controller() -> _Waypoints:
-    def button(objects: np.ndarray) -> np.ndarray:
-        return objects[desk.GREEN_BUTTON, desk.POS]
-
-    return _Waypoints(
-        [
-            (lambda agent, objects: button(objects) + [0.0, 0.0, 0.1], 0.02, 60),
-            (lambda agent, objects: button(objects) + [0.0, 0.0, -0.05], 0.0, 0),
-        ]
-    )
+def _button_controller() -> _Skill:
+    return _Skill(lambda: press_button(desk.GREEN_BUTTON))
 
 
 class _FlatBlockController:
@@ -526,9 +486,10 @@ def test_a_pressed_button_springs_back_so_episodes_score_their_best_step() -> No
         td[ACTION] = policy(td)
         td = env.step(td)["next"]
         success.append(td[SUCCESS].item())
-    release = _Waypoints([(lambda agent, objects: objects[desk.GREEN_BUTTON, desk.POS] + [0, 0, 0.15], 0.0, 0)])
-    for _ in range(25):
-        td[ACTION] = release(td)
+    for _ in range(25):  # up, away from the button
+        td[ACTION] = _action(td[AGENT_OBS].double().numpy(),
+                             td[OBJECTS_OBS][desk.GREEN_BUTTON, desk.POS].double().numpy()
+                             + [0, 0, 0.15])
         td = env.step(td)["next"]
         success.append(td[SUCCESS].item())
     scores = torch.tensor(success)
