@@ -222,7 +222,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         if cfg.policy == "icem":
             policy = collection.PlanningPolicy(planner, model, reward)
         else:
-            policy = make_scripted_explorer(cfg.env.name) if cfg.policy == "scripted" else None
+            policy = make_scripted_explorer(cfg.env.name, seed=cfg.seed) if cfg.policy == "scripted" else None
         planning = isinstance(policy, collection.PlanningPolicy)
         remaining_rounds = (cfg.env.iterations - iteration) * rounds_per_iteration - rounds
         collector = None

@@ -171,11 +171,11 @@ def worker_policy(spec: WorkerSpec) -> PlanningPolicy:
 
 
 def worker_explorer(spec: WorkerSpec) -> TensorDictModuleBase:
-    """A worker's scripted explorer (``policy=scripted``), seeded by the worker's torch generator."""
+    """A worker's scripted explorer (``policy=scripted``), seeded with the worker's planner seed."""
     from ceeus_torchrl.explorers import make_scripted_explorer
 
     torch.set_num_threads(spec.threads)
-    return make_scripted_explorer(spec.env)
+    return make_scripted_explorer(spec.env, seed=spec.planner_seed)
 
 
 def worker_specs(cfg: configs.FreePlayConfig, probe: EnvBase, policy: PlanningPolicy | None,

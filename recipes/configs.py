@@ -502,8 +502,8 @@ class ZeroShotConfig(RecipeConfig):
         _one_of(self, "model", ("learned", "ground_truth"))
         if self.model == "learned":
             _require(self, self.checkpoint is not None, "checkpoint",
-                     "a free-play run directory, a checkpoint file or pretrained:NAME "
-                     "(or set model=ground_truth)")
+                     "given (checkpoint=RUN_DIR, a checkpoint file or pretrained:NAME) "
+                     "or model=ground_truth")
         else:
             _require(self, self.checkpoint is None, "checkpoint",
                      "unset with model=ground_truth (the simulator is the model)")

@@ -32,25 +32,29 @@ class ScriptedExplorer(TensorDictModuleBase):
     """Base class of the noisy scripted explorers (one subclass per env).
 
     Each env of a batch has its own episode state and its own NumPy generator,
-    seeded at the start of every episode from torch's global generator: so
-    ``torch.manual_seed`` makes collection reproducible, and a run resumed at
-    an episode boundary with torch's generator restored continues exactly.
+    seeded at the start of every episode from ``seed`` and the episode's first
+    observation. An episode's actions are thus fixed by the explorer's seed and
+    the env's (seeded) reset, whatever else was drawn before: a collection is
+    reproducible, and a run resumed at an episode boundary continues exactly,
+    on any worker.
 
     Args:
         action_dim: the env's action size.
         noise_std: std of the Gaussian noise added to every scripted action
             (before clipping to [-1, 1]).
+        seed: the explorer's seed.
     """
 
     in_keys = [AGENT_OBS, OBJECTS_OBS, "is_init"]
     out_keys = [ACTION]
 
-    def __init__(self, action_dim: int, *, noise_std: float = 0.1) -> None:
+    def __init__(self, action_dim: int, *, noise_std: float = 0.1, seed: int = 0) -> None:
         super().__init__()
         if not noise_std >= 0:
             raise ValueError(f"{type(self).__name__}: noise_std must be >= 0, got {noise_std}")
         self.action_dim = int(action_dim)
         self.noise_std = float(noise_std)
+        self.seed = int(seed)
         self._states: list[dict[str, Any] | None] = []
         self._rngs: list[np.random.Generator] = []
 
@@ -82,8 +86,7 @@ class ScriptedExplorer(TensorDictModuleBase):
         actions = np.empty((rows, self.action_dim))
         for i in range(rows):
             if init[i] or self._states[i] is None:
-                seed = int(torch.randint(0, 2**62, (), dtype=torch.int64).item())
-                self._rngs[i] = np.random.default_rng(seed)
+                self._rngs[i] = self._episode_generator(agent[i], objects[i])
                 self._states[i] = self.new_episode(self._rngs[i], agent[i], objects[i])
             rng = self._rngs[i]
             action = np.asarray(self.act(self._states[i], rng, agent[i], objects[i]), float)
@@ -93,6 +96,12 @@ class ScriptedExplorer(TensorDictModuleBase):
         tensordict.set(ACTION, torch.as_tensor(actions, dtype=torch.float32, device=device)
                        .reshape(*batch, self.action_dim))
         return tensordict
+
+    def _episode_generator(self, agent: np.ndarray, objects: np.ndarray) -> np.random.Generator:
+        """The generator of an episode: from the seed and the episode's first observation."""
+        first = np.concatenate([agent.ravel(), objects.ravel()])
+        words = np.frombuffer(first.astype(np.float64).tobytes(), dtype=np.uint32)
+        return np.random.default_rng(np.random.SeedSequence([self.seed, *words.tolist()]))
 
     @staticmethod
     def toward(position: np.ndarray, target: np.ndarray, scale: float) -> np.ndarray:

@@ -37,15 +37,12 @@ class ConstructionHandler(WaypointExplorer):
 
     Args:
         skill_probs: chances of the ``carry``, ``knock`` and ``touch`` skills.
-        noise_std: see :class:`~ceeus_torchrl.explorers.ScriptedExplorer`.
+        noise_std, seed: see :class:`~ceeus_torchrl.explorers.ScriptedExplorer`.
 
     Examples:
-        >>> import torch
         >>> from torchrl.envs import InitTracker, TransformedEnv
         >>> from ceeus_torchrl.envs import ConstructionEnv
         >>> env = TransformedEnv(ConstructionEnv(num_blocks=2, seed=0), InitTracker())
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
         >>> env.rollout(3, ConstructionHandler())["action"].shape
         torch.Size([3, 4])
     """
@@ -53,8 +50,8 @@ class ConstructionHandler(WaypointExplorer):
     step_scale = ACTION_SCALE
 
     def __init__(self, *, skill_probs: tuple[float, float, float] = (0.6, 0.25, 0.15),
-                 noise_std: float = 0.1) -> None:
-        super().__init__(action_dim=4, noise_std=noise_std)
+                 noise_std: float = 0.1, seed: int = 0) -> None:
+        super().__init__(action_dim=4, noise_std=noise_std, seed=seed)
         probs = np.asarray(skill_probs, dtype=float)
         if probs.shape != (3,) or (probs < 0).any() or probs.sum() <= 0:
             raise ValueError(f"ConstructionHandler: skill_probs must be 3 chances >= 0, "

@@ -35,21 +35,19 @@ class PlaygroundPusher(ScriptedExplorer):
     Args:
         wander_prob: chance that the next segment wanders to a random point
             rather than pushing an object.
-        noise_std: see :class:`ScriptedExplorer`.
+        noise_std, seed: see :class:`ScriptedExplorer`.
 
     Examples:
-        >>> import torch
         >>> from torchrl.envs import InitTracker, TransformedEnv
         >>> from ceeus_torchrl.envs import PlaygroundEnv
         >>> env = TransformedEnv(PlaygroundEnv(seed=0), InitTracker())
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
         >>> env.rollout(5, PlaygroundPusher())["action"].shape
         torch.Size([5, 2])
     """
 
-    def __init__(self, *, wander_prob: float = 0.1, noise_std: float = 0.1) -> None:
-        super().__init__(action_dim=2, noise_std=noise_std)
+    def __init__(self, *, wander_prob: float = 0.1, noise_std: float = 0.1,
+                 seed: int = 0) -> None:
+        super().__init__(action_dim=2, noise_std=noise_std, seed=seed)
         self.wander_prob = float(wander_prob)
 
     def new_episode(self, rng, agent, objects) -> dict[str, Any]:

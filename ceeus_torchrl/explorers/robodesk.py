@@ -91,15 +91,12 @@ class DeskExplorer(WaypointExplorer):
 
     Args:
         skills: each skill's chance (keys of :data:`DESK_SKILLS`); default: equal.
-        noise_std: see :class:`~ceeus_torchrl.explorers.ScriptedExplorer`.
+        noise_std, seed: see :class:`~ceeus_torchrl.explorers.ScriptedExplorer`.
 
     Examples:
-        >>> import torch
         >>> from torchrl.envs import InitTracker, TransformedEnv
         >>> from ceeus_torchrl.envs import RoboDeskEnv
         >>> env = TransformedEnv(RoboDeskEnv(seed=0), InitTracker())
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
         >>> env.rollout(3, DeskExplorer())["action"].shape
         torch.Size([3, 8])
     """
@@ -108,8 +105,8 @@ class DeskExplorer(WaypointExplorer):
     step_scale = POSITION_SCALE
 
     def __init__(self, *, skills: Mapping[str, float] | None = None,
-                 noise_std: float = 0.1) -> None:
-        super().__init__(action_dim=desk.ACTION_DIM, noise_std=noise_std)
+                 noise_std: float = 0.1, seed: int = 0) -> None:
+        super().__init__(action_dim=desk.ACTION_DIM, noise_std=noise_std, seed=seed)
         skills = dict.fromkeys(DESK_SKILLS, 1.0) if skills is None else dict(skills)
         unknown = sorted(set(skills) - set(DESK_SKILLS))
         if unknown or not skills or min(skills.values()) < 0 or sum(skills.values()) <= 0:
