@@ -22,6 +22,10 @@ disagreement reward, and times one planning call of
 * ``icem scatter-GNN``: the eager fast-path planner with the original's
   gather/scatter edge-list GNN (imported from ``bench_world_models.py`` when it
   provides one; skipped otherwise);
+* ``simulator as model`` (with ``--ground-truth``): the same planner and budget
+  on a :class:`~ceeus_torchrl.envs.GroundTruthModelEnv`, the env's own MuJoCo
+  physics stepping every candidate (from a real reset of PLAYGROUND push /
+  CONSTRUCTION pick & place with 4 objects, on ``--threads`` simulators);
 
 as the median (and minimum) over ``--repeats`` calls, interleaved round-robin in
 shuffled order so that load from other processes hits all variants alike. It
@@ -190,6 +194,7 @@ def bench_setting(
     bf16: bool = True,
     agreement_states: int = 8,
     seed: int = 0,
+    ground_truth: bool = False,
 ) -> dict[str, Any]:
     setting = SETTINGS[name]
     torch.manual_seed(seed)
@@ -222,6 +227,8 @@ def bench_setting(
     scatter = _scatter_gnn(model, setting)
     if scatter is not None:
         add_icem("icem scatter-GNN", _model_env(scatter, setting), compile=False)
+    if ground_truth:
+        planners["simulator as model"] = _ground_truth_call(setting, config, seed, threads)
 
     first_action: dict[str, torch.Tensor] = {}
     for label, call in planners.items():  # warm-up (and compile)
@@ -357,6 +364,29 @@ def _plan_agreement(
     )
     out["states"] = states
     return out
+
+
+GROUND_TRUTH_TASK = {"construction": "pick_and_place", "playground": "push"}
+"""The goal task whose reward the simulator-as-model planner plans on (its cost is the physics)."""
+
+
+def _ground_truth_call(setting: dict[str, Any], config: Any, seed: int,
+                       threads: int) -> Callable[[], Any]:
+    """One planning call with the env's own simulator as the model, from a real reset."""
+    from ceeus_torchrl.envs import ConstructionEnv, GroundTruthModelEnv, PlaygroundEnv
+    from ceeus_torchrl.rewards import TaskReward
+
+    task, n = GROUND_TRUTH_TASK[setting["env"]], setting["num_objects"]
+    if setting["env"] == "construction":
+        env = ConstructionEnv(num_blocks=n, task=task, seed=seed, observe_sim_state=True)
+    else:
+        objects = get_task("playground", task).object_types(n)
+        env = PlaygroundEnv(objects, task=task, seed=seed, observe_sim_state=True)
+    model_env = GroundTruthModelEnv(env, TaskReward.from_env(env, member_mean=False),
+                                    threads=threads)
+    planner = ICEMPlanner(model_env, config, seed=seed, compile=False)
+    start = env.reset()
+    return lambda: planner(start.clone())
 
 
 def _print(result: dict[str, Any]) -> None:
@@ -555,6 +585,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "--json", type=Path, default=None, help="also write the results here"
     )
     parser.add_argument(
+        "--ground-truth", action="store_true",
+        help="also time a call with the simulator itself as the model (seconds per call)",
+    )
+    parser.add_argument(
         "--num-envs", type=int, nargs="+", default=None, metavar="K",
         help="study: batched planning calls for these env counts (e.g. 1 2 5 10)",
     )
@@ -586,6 +620,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             not args.no_compile,
             not args.no_bf16,
             args.agreement_states,
+            ground_truth=args.ground_truth,
         )
         _print(result)
         results.append(result)
