@@ -586,7 +586,7 @@ class EvaluateConfig:
 
     runs: list[str] = MISSING
     tasks: list[str] = MISSING
-    env: str | None = None  # the runs' env; needed when runs=[ground_truth] alone
+    env: str | None = None  # the runs' env; needed when runs hold only ground_truth, do_nothing
     iterations: list[int] | None = None
     episodes: int = 100
     episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)

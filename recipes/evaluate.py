@@ -18,7 +18,7 @@ line per method) and ``interaction_metrics.png``. The config is
     python recipes/evaluate.py runs=[RUN] tasks=[stack:2,stack:3] iterations=[100,300] episodes=20
     python recipes/evaluate.py output_dir=runs/evaluate/x runs=[RUN] tasks=[push]  # resumes x
     python recipes/evaluate.py runs=[ground_truth,RUN] tasks=[push]  # the simulator as the model too
-    python recipes/evaluate.py runs=[ground_truth] env=construction tasks=[stack:2] episodes=5
+    python recipes/evaluate.py runs=[ground_truth,do_nothing] env=construction tasks=[stack:2] episodes=5
 """
 
 from __future__ import annotations
@@ -88,12 +88,12 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
     # What to play: runs -> checkpoints x tasks x episodes, all checked before any plays.
     try:
         runs = [evaluation.describe_run(r) for r in cfg.runs]
-        # The simulator (runs entry ground_truth) takes the env of the other runs or env=.
+        # ground_truth and do_nothing take the env of the other runs or env=.
         envs = sorted({str(r["env"]) for r in runs if r["env"] is not None}
                       | ({cfg.env} if cfg.env else set()))
         if not envs:
-            raise ValueError("runs=[ground_truth] alone: name its env with env=playground, "
-                             "env=construction or env=robodesk")
+            raise ValueError("runs of ground_truth or do_nothing alone: name their env with "
+                             "env=playground, env=construction or env=robodesk")
         if len(envs) != 1:
             raise ValueError(f"runs: all runs (and env=) must be of one env, got {envs}")
         specs = [evaluation.parse_task(envs[0], t, cfg.forms) for t in cfg.tasks]

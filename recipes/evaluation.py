@@ -36,6 +36,22 @@ GROUND_TRUTH = "ground_truth"
 """The run entry (and zero_shot.py's ``model=``) that plans with the simulator as the model."""
 GROUND_TRUTH_METHOD = "simulator as model"
 """Its method name in the tables."""
+DO_NOTHING = "do_nothing"
+"""The run entry whose agent does nothing (zero actions): what the start states score."""
+DO_NOTHING_METHOD = "agent does nothing"
+"""Its method name in the tables."""
+MODEL_FREE_RUNS = {GROUND_TRUTH: GROUND_TRUTH_METHOD, DO_NOTHING: DO_NOTHING_METHOD}
+"""The run entries without a checkpoint, and their method names."""
+
+
+class _ZeroActions:
+    """The do-nothing policy: writes a zero action."""
+
+    def __init__(self, action_spec) -> None:
+        self.spec = action_spec
+
+    def __call__(self, td):
+        return td.set("action", self.spec.zero())
 
 
 @dataclass(frozen=True)
@@ -135,6 +151,17 @@ class EpisodeWorker:
             self._players[key] = (None, env, planner, GROUND_TRUTH)
         return key
 
+    def _idle_player(self, spec: TaskSpec, steps: int):
+        """The env and the do-nothing policy."""
+        import utils
+
+        key = (DO_NOTHING, spec, steps)
+        if key not in self._players:
+            env = utils.make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
+                                 max_episode_steps=steps, **spec.env_kwargs())
+            self._players[key] = (None, env, _ZeroActions(env.action_spec), DO_NOTHING)
+        return key
+
     def _player(self, model: torch.nn.Module, spec: TaskSpec, steps: int):
         from ceeus_torchrl.models import build_world_model
         from ceeus_torchrl.rewards import TaskReward
@@ -159,6 +186,8 @@ class EpisodeWorker:
         """Play one episode; its result row (``score`` and the episode's identity)."""
         if episode.checkpoint == GROUND_TRUTH:
             key = self._simulator_player(episode.spec, episode.steps)
+        elif episode.checkpoint == DO_NOTHING:
+            key = self._idle_player(episode.spec, episode.steps)
         else:
             key = self._player(self.model(episode.checkpoint, episode.spec), episode.spec,
                                episode.steps)
@@ -168,8 +197,9 @@ class EpisodeWorker:
             net.load_state_dict(model.state_dict())
             self._players[key] = (net, env, planner, episode.checkpoint)
         env.set_seed(episode.seed)
-        planner.set_seed(episode.seed)
-        planner.reset_plan()
+        if isinstance(planner, torch.nn.Module):  # not the do-nothing policy
+            planner.set_seed(episode.seed)
+            planner.reset_plan()
         scoring = get_task(episode.spec.env, episode.spec.task).scoring
         successes = []
         with torch.no_grad():
@@ -223,15 +253,16 @@ def describe_run(spec: str) -> dict[str, Any]:
     """A free-play run's method, seed and checkpoints, read from its directory.
 
     ``spec`` may also be a checkpoint file or ``pretrained:NAME``: one
-    checkpoint, the method named after it; or ``ground_truth``: the simulator
-    itself as the model (no checkpoint, no env of its own). ``fixed_objects`` is the one
+    checkpoint, the method named after it; or ``ground_truth`` (the simulator
+    itself as the model) or ``do_nothing`` (zero actions): no checkpoint, no env
+    of their own. ``fixed_objects`` is the one
     object count a model handles (the MLP baseline's), else ``None``.
     """
     from ceeus_torchrl.models import checkpoint, checkpoint_path, read_checkpoint
 
-    if spec == GROUND_TRUTH:  # the simulator of whichever env the other runs (or env=) name
-        return {"run": GROUND_TRUTH, "seed": None, "method": GROUND_TRUTH_METHOD,
-                "checkpoints": {None: GROUND_TRUTH}, "env": None, "fixed_objects": None}
+    if spec in MODEL_FREE_RUNS:  # in whichever env the other runs (or env=) name
+        return {"run": spec, "seed": None, "method": MODEL_FREE_RUNS[spec],
+                "checkpoints": {None: spec}, "env": None, "fixed_objects": None}
     path = Path(spec)
     if path.is_dir() and (path / "config.yaml").is_file():
         from omegaconf import OmegaConf
@@ -285,7 +316,7 @@ def episodes_for(runs: Iterable[Mapping[str, Any]], specs: Sequence[TaskSpec], *
         else:
             specs_run = list(specs)
         chosen = run["checkpoints"]
-        if iterations is not None and run["run"] != GROUND_TRUTH:  # the simulator has none
+        if iterations is not None and run["run"] not in MODEL_FREE_RUNS:  # they have none
             missing = sorted(set(iterations) - set(chosen))
             if missing:
                 raise ValueError(f"{run['run']}: no checkpoint of iteration(s) {missing} "

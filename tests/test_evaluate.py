@@ -237,8 +237,31 @@ def test_the_simulator_as_model_beside_a_run_and_in_zero_shot(runs: dict[str, Pa
     assert result["model"] == evaluation.GROUND_TRUTH_METHOD
 
 
+@pytest.mark.slow
+def test_an_agent_that_does_nothing_scores_the_start_states(tmp_path: Path):
+    """``do_nothing`` plays zero actions: push with the goal drawn over the objects' start."""
+    import torch
+
+    out = tmp_path / "ev"
+    recipe("evaluate.py", "runs=[do_nothing]", "env=playground", "tasks=[push:6]", "episodes=3",
+           "episode_length=5", f"output_dir={out}", "workers=1")
+    rows = read_rows(out)
+    assert [r["method"] for r in rows] == [evaluation.DO_NOTHING_METHOD] * 3
+    # The same episodes with zero actions through the env directly.
+    spec = evaluation.parse_task("playground", "push:6", "published")
+    import utils
+
+    for row in rows:
+        env = utils.make_env("playground", "push", device=torch.device("cpu"), seed=row["seed"],
+                             max_episode_steps=5, **spec.env_kwargs())
+        td = env.reset()
+        for _ in range(5):
+            td = env.step(td.set("action", torch.zeros(2)))["next"]
+        assert row["score"] == td["success"].item()
+
+
 @pytest.mark.parametrize("script, overrides, message", [
-    ("evaluate.py", ["runs=[ground_truth]", "tasks=[push]"], "name its env with env="),
+    ("evaluate.py", ["runs=[ground_truth]", "tasks=[push]"], "name their env with env="),
     ("evaluate.py", ["runs=[ground_truth]", "env=moon", "tasks=[push]"], "EvaluateConfig.env"),
     ("zero_shot.py", ["task=push", "model=ground_truth", "checkpoint=pretrained:playground"],
      "checkpoint must be unset with model=ground_truth"),
