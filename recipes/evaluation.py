@@ -417,8 +417,9 @@ def markdown_table(summary: Mapping[str, Any]) -> str:
                 cells.append("–")
                 continue
             mark = "" if e["stderr_over"] == "seeds" else "†"
+            at = "" if e["iteration"] is None else f", it. {e['iteration']}"
             cells.append(f"{e['success_mean']:.3f} ± {e['success_stderr']:.3f}{mark} "
-                         f"({e['seeds']} × {e['episodes'] // e['seeds']} ep., it. {e['iteration']})")
+                         f"({e['seeds']} × {e['episodes'] // e['seeds']} ep.{at})")
         lines.append(f"| {task} | {n} | " + " | ".join(cells) + " |")
     lines += ["", "Success rate, mean ± standard error across seeds (free-play runs), episodes "
               "pooled within a seed; (seeds × episodes per seed, free-play iteration of the "
