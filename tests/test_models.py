@@ -803,3 +803,12 @@ def test_bfloat16_matmuls_stay_close_to_float32(rounds):
     with pytest.raises(ValueError, match="floating"):
         with net.prepared(matmul_dtype=torch.int8):
             pass
+
+
+def test_the_robodesk_gnn_trains_as_the_original():
+    """robodesk/common/gnn_ensemble.yaml: width 256, batch 250, 20 epochs, running stats."""
+    from ceeus_torchrl.models import training_preset
+
+    p = training_preset("robodesk", "gnn")
+    assert (p.hidden, p.batch_size, p.epochs, p.normalizer_mode, p.lr, p.weight_decay) == (
+        256, 250, 20, "running", 1e-5, 1e-3)

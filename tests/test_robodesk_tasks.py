@@ -87,17 +87,23 @@ def _ee_at(agent: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
 
 
 # ------------------------------------------------------- the declarations
+ORIGINAL_EPISODE_STEPS = {"open_drawer": 250, "open_slide": 250, "push_green": 150,
+                          "flat_block_off_table": 300}
+"""The task_horizon of the original's per-task zero-shot configs."""
+
 @pytest.mark.parametrize("name", TASKS)
 def test_declaration(name: str) -> None:
     task = get_task("robodesk", name)
     assert (task.env, task.num_objects, task.goal_dim, task.scoring) == ("robodesk", 8, 3, "max")
-    assert task.reward_forms == ("paper",)
+    # The original code's cost (the published default) and RoboDesk's dense terms.
+    assert task.reward_forms == ("paper", "original") and task.published_reward_form == "original"
     # The flat-block task also has RoboDesk's effective check (D49), the published form.
     forms = ("paper", "original") if name == "flat_block_off_table" else ("paper",)
     assert task.success_forms == forms and task.published_success_form == forms[-1]
-    assert 100 <= task.episode_steps <= 250
+    # The original's per-task episode lengths and zero-shot controller (horizon 40).
+    assert task.episode_steps == ORIGINAL_EPISODE_STEPS[name]
     config = task.planner_config()
-    assert (config.num_samples, config.num_elites) == (64, 5)
+    assert (config.num_samples, config.num_elites, config.planning_horizon) == (64, 5, 40)
     assert isinstance(task.eval_seed, int)
 
 
@@ -495,3 +501,39 @@ def test_a_pressed_button_springs_back_so_episodes_score_their_best_step() -> No
     scores = torch.tensor(success)
     assert episode_score(scores, "final").item() == 0.0
     assert episode_score(scores, get_task("robodesk", "push_green").scoring).item() == 1.0
+
+
+# ------------------------------------------------ the original's costs (the published default)
+def _episode_return(task: str, policy, steps: int = 80) -> float:
+    """Summed original-form reward of a short episode (seed 0) under ``policy``."""
+    env = RoboDeskEnv(task=task, seed=0, reward_form="original")
+    td, total = env.reset(), 0.0
+    for _ in range(steps):
+        td[ACTION] = policy(td)
+        td = env.step(td)["next"]
+        total += td["reward"].item()
+    env.close()
+    return total
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_solving_controller_earns_more_original_reward_than_a_still_arm(task: str) -> None:
+    solving = _episode_return(task, CONTROLLERS[task]())
+    still = _episode_return(task, lambda td: torch.zeros(desk.ACTION_DIM))
+    assert solving > still + 1.0, (solving, still)
+
+
+@pytest.mark.parametrize("task, index, axis, sign", [
+    ("open_drawer", desk.DRAWER, 1, -1.0),  # the drawer opens towards -y
+    ("open_slide", desk.SLIDE, 0, 1.0),  # the door opens towards +x
+    ("push_green", desk.GREEN_BUTTON, 2, -1.0),  # the button goes down
+    ("flat_block_off_table", desk.FLAT_BLOCK, 2, -1.0),  # the block falls
+])
+def test_each_original_cost_rises_with_progress_at_a_fixed_hand(task, index, axis, sign) -> None:
+    agent, objects, goal = _state()
+    objects.requires_grad_(True)
+    reward = get_task("robodesk", task).reward(agent, objects, goal, form="original")
+    (grad,) = torch.autograd.grad(reward, objects)
+    # Progress is worth a unit of reward per metre; the hand's pull is weak beside it.
+    assert sign * grad[index, axis].item() > 0.9
+    assert grad.abs().sum().item() - abs(grad[index, axis].item()) < 0.11

@@ -115,11 +115,14 @@ _PRESETS = MappingProxyType(
         ),
     }
 )
-# ROBODESK: the original's GNN width 256; the training settings are CONSTRUCTION's,
-# as no table gives them (docs/deviations.md D48).
+# ROBODESK: the original's robodesk/common/gnn_ensemble.yaml (width 256, batch 250,
+# 20 epochs, running normaliser; CONSTRUCTION's lr and decay); the MLP is still
+# CONSTRUCTION's (docs/deviations.md D48).
 _PRESETS = MappingProxyType({
     **_PRESETS,
-    ("gnn", "robodesk"): dataclasses.replace(_PRESETS["gnn", "construction"], hidden=256),
+    ("gnn", "robodesk"): dataclasses.replace(_PRESETS["gnn", "construction"], hidden=256,
+                                             batch_size=250, epochs=20,
+                                             normalizer_mode="running"),
     ("mlp", "robodesk"): _PRESETS["mlp", "construction"],
 })
 

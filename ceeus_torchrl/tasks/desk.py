@@ -62,6 +62,7 @@ __all__ = [
     "drawer_handle",
     "drawer_opening",
     "moved",
+    "original_shaping",
     "reach_reward",
     "slide_handle",
     "slide_opening",
@@ -160,6 +161,15 @@ def reach_reward(agent: torch.Tensor, point: torch.Tensor, max_dist: float = 1.0
     return (1.0 - dist / max_dist).clamp(0.0, 1.0)
 
 
+def original_shaping(agent: torch.Tensor, point: torch.Tensor, weight: float) -> torch.Tensor:
+    """The original code's distance shaping ``-weight * ||ee - point||``, shape ``point.shape[:-1]``.
+
+    Every ROBODESK cost of the original (its ``cost_fn``) is a linear progress term
+    minus this; the point is the entity's body position, not its handle.
+    """
+    return -weight * torch.linalg.vector_norm(agent[..., EE_POS] - point, dim=-1)
+
+
 def moved(objects: torch.Tensor, goal: torch.Tensor, index: int) -> torch.Tensor:
     """How far (m, 3-D) entity ``index`` is from its position in ``goal`` (the reset positions)."""
     return torch.linalg.vector_norm(objects[..., index, POS] - goal[..., index, :3], dim=-1)
@@ -171,15 +181,20 @@ class DeskTask(Task):
     Eight entities; the goal is every entity's position at reset (the
     reference of the "stay put" terms), drawn from nothing; an episode is
     solved once success held at some step (RoboDesk's ``"success"`` reward:
-    a button springs back); the original's RoboDesk controller sizes (64
-    samples, 5 elites) with free play's 30-step horizon (docs/deviations.md D49).
+    a button springs back); the original's zero-shot controller (its
+    ``controller_tasks.yaml``: 64 samples, 5 elites, horizon 40, docs/deviations.md
+    D49). Two reward forms: ``"original"`` (the published default), the original
+    code's dense cost of the observation negated (a linear progress term with a
+    weak pull of the end effector towards the entity's body); ``"paper"``,
+    RoboDesk's own dense reward terms written on the state (clipped to [0, 1]).
     """
 
     env = "robodesk"
     num_objects = NUM_ENTITIES
     goal_dim = 3
     scoring = "max"
-    planner = {"num_samples": 64, "num_elites": 5, "planning_horizon": 30}
+    reward_forms = ("paper", "original")
+    planner = {"num_samples": 64, "num_elites": 5, "planning_horizon": 40}
 
     def sample_goal(self, env: Any, rng: np.random.Generator) -> np.ndarray:
         """The entity positions at reset (``env.initial_positions``; draws nothing from ``rng``)."""

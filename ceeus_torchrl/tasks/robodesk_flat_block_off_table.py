@@ -8,19 +8,21 @@ reset positions are a view of the live simulator array, docs/deviations.md
 D49); the zero-shot recipes default to it, as to every task's original form. An episode counts as solved once success
 held at some step (``scoring = "max"``).
 
-Dense reward (RoboDesk's push-off-table terms, on the state alone), with
+Reward ``form="original"`` (the original code's cost negated, the published
+default): ``R = 1 - z / 0.77478449 - 0.001 · ||ee - flat block||``, with 0.77478449 m
+the flat block's resting height in the original. ``form="paper"`` (RoboDesk's
+push-off-table terms, on the state alone), with
 ``z₀`` the flat block's height at reset and ``d_k`` how far the ball and the
 upright block moved:
 ``R = 0.75 · clip(0.8 · (1 - z / z₀) + 0.1 · (1 - d_ball / 5) + 0.1 · (1 - d_upright / 5), 0, 1)
 + 0.25 · clip(1 - ||ee - flat block||, 0, 1)``.
 
-Episode length 250 steps (10 s): a scripted controller that reads only the
-observation (tests/test_robodesk_tasks.py) needs 42-158 steps, 71 in the median
-(it solves 92 of seeds 0-99: over to just behind the block, down, push it
-over the desk's front edge, and again when the fingers slip past it); the
-longest of the ROBODESK episodes. Planner (none published for this task):
-the original's RoboDesk controller sizes, 64 samples and 5 elites, and a
-30-step horizon (docs/deviations.md D49).
+Episode length 300 steps (12 s), the original's: a scripted controller that
+reads only the observation (tests/test_robodesk_tasks.py) needs 42-158 steps,
+71 in the median (it solves 92 of seeds 0-99: over to just behind the block,
+down, push it over the desk's front edge, and again when the fingers slip past
+it). Planner: the original's zero-shot controller, 64 samples, 5 elites,
+horizon 40 (docs/deviations.md D49).
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ __all__ = [
     "MOVEMENT_SCALE",
     "OFF_TABLE_Z",
     "STAY_PUT_THRESHOLD",
+    "FLAT_BLOCK_REST_Z",
+    "flat_block_off_table_original_reward",
     "flat_block_off_table_reward",
     "flat_block_off_table_success",
 ]
@@ -48,6 +52,14 @@ STAY_PUT_THRESHOLD = 0.01
 MOVEMENT_SCALE = 5.0
 """Distance (m) that scales the reward's stay-put terms (RoboDesk's ``max_dist``)."""
 _OTHERS = (desk.BALL, desk.UPRIGHT_BLOCK)
+FLAT_BLOCK_REST_Z = 0.77478449
+"""The flat block's resting height in the original code (m): its cost's scale."""
+
+
+def flat_block_off_table_original_reward(agent: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+    """The original code's push-off-table cost negated, ``[...]`` (see the module docstring)."""
+    block = objects[..., desk.FLAT_BLOCK, desk.POS]
+    return 1.0 - block[..., 2] / FLAT_BLOCK_REST_Z + desk.original_shaping(agent, block, 0.001)
 
 
 def flat_block_off_table_reward(
@@ -79,7 +91,7 @@ def flat_block_off_table_success(
 
 @register_task
 class FlatBlockOffTable(desk.DeskTask):
-    """ROBODESK Flat block off table (250 steps; 64 samples, 5 elites, horizon 30).
+    """ROBODESK Flat block off table (300 steps; 64 samples, 5 elites, horizon 40).
 
     Examples:
         >>> import torch
@@ -98,11 +110,13 @@ class FlatBlockOffTable(desk.DeskTask):
     """
 
     name = "flat_block_off_table"
-    episode_steps = 250
+    episode_steps = 300
     eval_seed = 3104
     success_forms = ("paper", "original")
 
     def reward(self, agent, objects, goal, *, form: str = "paper", **context: Any) -> torch.Tensor:
+        if form == "original":
+            return flat_block_off_table_original_reward(agent, objects)
         return flat_block_off_table_reward(agent, objects, goal)
 
     def success(self, agent, objects, goal, *, form: str = "paper") -> torch.Tensor:

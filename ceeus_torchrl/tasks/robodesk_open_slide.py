@@ -4,20 +4,21 @@ Success (RoboDesk's): the slide's joint exceeds 0.55 (of its 0.6 m range),
 i.e. :func:`~ceeus_torchrl.tasks.desk.slide_opening` > 0.55. An episode counts
 as solved once success held at some step (``scoring = "max"``).
 
-Dense reward (RoboDesk's slide terms, on the state alone):
-``R = 0.9 · (0.75 · clip(opening / 0.6, 0, 1) + 0.25 · clip(1 - ||ee - t||, 0, 1))
+Reward ``form="original"`` (the original code's cost negated, the published
+default): ``R = opening - 0.55 - 0.05 · ||ee - slide||``, with ``slide`` the
+sliding door's body position. ``form="paper"`` (RoboDesk's slide terms, on the
+state alone): ``R = 0.9 · (0.75 · clip(opening / 0.6, 0, 1) + 0.25 · clip(1 - ||ee - t||, 0, 1))
 + 0.1 · (0.33 [flat block stayed] + 0.33 [upright block stayed] + 0.34 [ball stayed])``,
 where ``t`` is the handle (:data:`~ceeus_torchrl.tasks.desk.SLIDE_HANDLE_OFFSET`
 from the slide body) less 0.15 m in x, the side from which the door is
 pushed open, and an entity "stayed" while it is within 0.01 m of its
 position at reset (the goal).
 
-Episode length 200 steps (8 s): a scripted controller that reads only the
-observation (tests/test_robodesk_tasks.py) needs 52-91 steps (seeds 0-39: to the
-handle's left side, then push it 0.35-0.55 m to the right); about twice the
-longest. Planner (none published for this task): the original's RoboDesk
-controller sizes, 64 samples and 5 elites, and a 30-step horizon
-(docs/deviations.md D49).
+Episode length 250 steps (10 s), the original's: a scripted controller that
+reads only the observation (tests/test_robodesk_tasks.py) needs 52-91 steps
+(seeds 0-39: to the handle's left side, then push it 0.35-0.55 m to the
+right). Planner: the original's zero-shot controller, 64 samples, 5 elites,
+horizon 40 (docs/deviations.md D49).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ __all__ = [
     "SLIDE_PROGRESS_SCALE",
     "SLIDE_TARGET_SHIFT",
     "STAY_PUT_THRESHOLD",
+    "open_slide_original_reward",
     "open_slide_reward",
     "open_slide_success",
 ]
@@ -48,6 +50,12 @@ SLIDE_TARGET_SHIFT = 0.15
 STAY_PUT_THRESHOLD = 0.01
 """A free body that moved less than this (m) from its reset position stayed put."""
 _STAY_PUT_WEIGHTS = ((desk.FLAT_BLOCK, 0.33), (desk.UPRIGHT_BLOCK, 0.33), (desk.BALL, 0.34))
+
+
+def open_slide_original_reward(agent: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+    """The original code's slide cost negated, ``[...]`` (see the module docstring)."""
+    progress = desk.slide_opening(objects) - SLIDE_OPEN_THRESHOLD
+    return progress + desk.original_shaping(agent, objects[..., desk.SLIDE, desk.POS], 0.05)
 
 
 def open_slide_reward(agent: torch.Tensor, objects: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -70,7 +78,7 @@ def open_slide_success(objects: torch.Tensor) -> torch.Tensor:
 
 @register_task
 class OpenSlide(desk.DeskTask):
-    """ROBODESK Open slide (200 steps; 64 samples, 5 elites, horizon 30).
+    """ROBODESK Open slide (250 steps; 64 samples, 5 elites, horizon 40).
 
     Examples:
         >>> import torch
@@ -83,10 +91,12 @@ class OpenSlide(desk.DeskTask):
     """
 
     name = "open_slide"
-    episode_steps = 200
+    episode_steps = 250
     eval_seed = 3102
 
     def reward(self, agent, objects, goal, *, form: str = "paper", **context: Any) -> torch.Tensor:
+        if form == "original":
+            return open_slide_original_reward(agent, objects)
         return open_slide_reward(agent, objects, goal)
 
     def success(self, agent, objects, goal, *, form: str = "paper") -> torch.Tensor:
