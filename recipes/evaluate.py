@@ -45,8 +45,10 @@ from tqdm import tqdm
 configs.register_evaluate()
 
 
-def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig) -> Iterator[dict]:
-    """Each episode's result row, as it finishes: in this process or on Ray actors."""
+def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig,
+         on_step=None) -> Iterator[dict]:
+    """Each episode's result row, as it finishes: in this process (``on_step(env, td)``
+    after every env step) or on Ray actors."""
     worker_args = {"planner": cfg.planner_settings, "compile": cfg.planner.compile,
                    "matmul_dtype": cfg.planner.matmul_dtype, "device": cfg.device,
                    "threads": cfg.worker_threads}
@@ -55,7 +57,7 @@ def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig) ->
         worker = evaluation.EpisodeWorker(**worker_args)
         try:
             for episode in episodes:
-                yield worker.play(episode)
+                yield worker.play(episode, callback=on_step)
         finally:
             worker.close()
         return
@@ -124,12 +126,18 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
     print(f"evaluate: {len(episodes)} episodes ({len(episodes) - len(todo)} already played) "
           f"of {len(runs)} run(s) x {len(specs)} task(s) -> {out_dir}")
 
-    progress = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
-                    desc="zero-shot episodes", unit="ep")
+    # A bar over env steps (an episode takes minutes); in-process it moves every step.
+    total = sum(e.steps for e in episodes)
+    progress = tqdm(total=total, initial=total - sum(e.steps for e in todo),
+                    desc="zero-shot episodes", unit="step")
+    played, finished_steps = 0, total - sum(e.steps for e in todo)
     try:
-        for row in play(todo, cfg):
+        for row in play(todo, cfg, on_step=lambda env_, td: progress.update(1)):
             evaluation.append_result(results_file, {**row, "settings": fingerprint})
-            progress.update(1)
+            played += 1
+            finished_steps += next(e.steps for e in todo if e.key == row["key"])
+            progress.update(finished_steps - progress.n)  # settled episodes stop early
+            progress.set_postfix_str(f"{played}/{len(todo)} episodes played")
     except KeyboardInterrupt:
         progress.close()
         raise utils.ConfigError(f"stopped: the finished episodes are in {results_file}; "
@@ -151,6 +159,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
         evaluation.plot_interaction(interaction, out_dir / "interaction_metrics.png")
     (out_dir / "results.md").write_text(table)
     print(table)
+    print(f"wrote {out_dir / 'results.md'}, results.json and episodes.jsonl")
 
 
 if __name__ == "__main__":

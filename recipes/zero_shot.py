@@ -79,13 +79,21 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     episodes = [evaluation.Episode(checkpoint, method, checkpoint, None, iteration, spec, e,
                                    cfg.seed + e, steps) for e in range(cfg.episodes)]
 
-    frames = []
-    def record(env_, td) -> None:  # the first video_steps frames of episode 0
-        if len(frames) < cfg.video_steps:
-            frames.append(env_.base_env.render())
+    # A bar over env steps (an episode takes minutes), with the scores so far.
+    bar = tqdm(total=len(episodes) * steps, desc=f"zero-shot {cfg.task.name}", unit="step")
+    frames, scores = [], []
 
-    scores = [worker.play(e, callback=record if cfg.video and e.episode == 0 else None)["score"]
-              for e in tqdm(episodes, desc=f"zero-shot {cfg.task.name}")]
+    def on_step(env_, td) -> None:
+        bar.update(1)
+        if cfg.video and len(scores) == 0 and len(frames) < cfg.video_steps:
+            frames.append(env_.base_env.render())  # the first video_steps frames of episode 0
+
+    for e in episodes:
+        scores.append(worker.play(e, callback=on_step)["score"])
+        bar.update(len(scores) * steps - bar.n)  # an episode whose score is settled stops early
+        bar.set_postfix_str(f"episode {len(scores)}/{len(episodes)}, "
+                            f"mean success {sum(scores) / len(scores):.3f}")
+    bar.close()
     worker.close()
     if frames:
         video.save_video(frames, out_dir / cfg.task.name)  # MP4 where TorchRL can, else GIF
@@ -109,6 +117,7 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     )
     (out_dir / "results.md").write_text(table)
     print(table)
+    print(f"wrote {out_dir / 'results.json'} and {out_dir / 'results.md'}")
 
 
 if __name__ == "__main__":
