@@ -941,3 +941,14 @@ def test_construction_success_form_and_success_at_reset(scratch_registry):
         _construction("near_test", 2, success_form="strict")
     # A sustained-success task has not held anything at reset.
     assert float(_construction("stack", 2).reset()[SUCCESS]) == 0.0
+
+
+def test_stacking_success_through_the_registry_is_the_papers_2_cm():
+    """The task the env and the evaluation use (not the helper): 1.5 cm off succeeds, 3 cm fails."""
+    task = get_task("construction", "stack")
+    goal = torch.tensor([[1.3, 0.75, 0.425], [1.3, 0.75, 0.475]])
+    for offset, solved in ((0.015, 1.0), (0.03, 0.0)):
+        objects = torch.zeros(2, 12)
+        objects[:, :3] = goal
+        objects[1, 0] += offset  # the top block off its goal
+        assert task.success(torch.zeros(10), objects, goal).item() == solved, offset

@@ -131,3 +131,16 @@ def test_compile_failure_falls_back_to_eager_training():
     expected = EnsembleTrainer(reference, epochs=2, batch_size=16, seed=0,
                                compile=False).fit(_transitions(40))
     torch.testing.assert_close(result.train_loss, expected.train_loss, rtol=1e-5, atol=0)
+
+
+def test_weight_decay_reaches_the_optimiser_and_shrinks_the_weights():
+    """Two trainings from the same seed and data: decay 0.5 leaves strictly smaller weights."""
+    norms = []
+    for decay in (0.0, 0.5):
+        torch.manual_seed(0)
+        model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=8)
+        trainer = EnsembleTrainer(model, epochs=3, batch_size=16, seed=0, lr=1e-2,
+                                  weight_decay=decay, compile=False)
+        trainer.fit(_transitions(64))
+        norms.append(sum(p.detach().norm() ** 2 for p in model.parameters()).sqrt().item())
+    assert norms[1] < 0.99 * norms[0], norms
