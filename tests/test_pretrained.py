@@ -30,6 +30,20 @@ def test_pretrained_playground_loads_by_name():
     assert checkpoint_path("pretrained:playground").stat().st_size < 5 * 2**20
 
 
+@pytest.mark.parametrize("name", pretrained_names())
+def test_every_shipped_model_loads_by_name_for_the_env_it_names(name: str):
+    """``ENV`` or ``ENV-scripted`` (a model of scripted data, docs/pretrained.md)."""
+    env, _, source = name.partition("-")
+    assert source in ("", "scripted"), name
+    model = load_world_model(f"pretrained:{name}", env=env)
+    assert model.checkpoint_extra["env"] == env
+    assert checkpoint_path(f"pretrained:{name}").stat().st_size < 5 * 2**20
+
+
+def test_the_scripted_data_models_are_shipped():
+    assert {"playground-scripted"} <= set(pretrained_names())
+
+
 def test_unknown_pretrained_name_lists_the_shipped_ones():
     with pytest.raises(ValueError, match="no pretrained model 'nope'; shipped: .*playground"):
         checkpoint_path("pretrained:nope")
