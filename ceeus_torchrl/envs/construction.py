@@ -163,6 +163,8 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
 
     Examples:
         >>> env = ConstructionEnv(num_blocks=2, task="stack", seed=0)
+        >>> env.num_blocks
+        2
         >>> td = env.rollout(3)
         >>> td["next", "objects", "observation"].shape
         torch.Size([3, 2, 12])
@@ -331,6 +333,11 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             )
         else:
             self.xml = simple_scene_xml(self.num_objects, targets=targets, overview=pose)
+
+    @property
+    def num_blocks(self) -> int:
+        """The number of blocks (the constructor's ``num_blocks``; also ``num_objects``)."""
+        return self.num_objects
 
     @property
     def goal(self) -> np.ndarray | None:
