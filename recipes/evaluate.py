@@ -120,8 +120,20 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
         raise utils.ConfigError(
             f"config error: {results_file} holds episodes played with other settings "
             "(forms, planner, seed, episode_length or matmul_dtype); choose another output_dir")
+    # A task's own defaults may have changed since (its episode length, its published
+    # forms): the rows record what they played.
+    played = {r["key"]: r for r in done}
+    for e in episodes:
+        row = played.get(e.key)
+        if row is not None and (row.get("steps"), row.get("reward_form"), row.get("success_form")) \
+                != (e.steps, e.spec.reward_form, e.spec.success_form):
+            raise utils.ConfigError(
+                f"config error: {results_file} holds {e.spec.task}:{e.spec.num_objects} episodes "
+                f"of {row.get('steps')} steps with the {row.get('reward_form')}/"
+                f"{row.get('success_form')} forms, not {e.steps} steps with "
+                f"{e.spec.reward_form}/{e.spec.success_form}; choose another output_dir")
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
-    finished = {r["key"] for r in done}
+    finished = set(played)
     todo = [e for e in episodes if e.key not in finished]
     print(f"evaluate: {len(episodes)} episodes ({len(episodes) - len(todo)} already played) "
           f"of {len(runs)} run(s) x {len(specs)} task(s) -> {out_dir}")

@@ -107,6 +107,13 @@ def test_evaluate_scores_match_zero_shot_and_resume_skips_played(runs: dict[str,
     proc = recipe("evaluate.py", "episodes=3", *args, "planner.num_samples=9", check=False)
     assert proc.returncode != 0
     assert "holds episodes played with other settings" in proc.stderr.strip().splitlines()[-1]
+    # So are episodes of another length (e.g. a task whose default length changed since).
+    rows = read_rows(out)
+    (out / "episodes.jsonl").write_text("".join(
+        json.dumps({**r, "steps": 5}) + "\n" for r in rows))
+    proc = recipe("evaluate.py", "episodes=3", *args, check=False)
+    assert proc.returncode != 0
+    assert "episodes of 5 steps" in proc.stderr.strip().splitlines()[-1]
 
 
 @pytest.mark.slow
