@@ -272,7 +272,7 @@ def test_an_agent_that_does_nothing_scores_the_start_states(tmp_path: Path):
     ("evaluate.py", ["runs=[ground_truth]", "env=moon", "tasks=[push]"], "EvaluateConfig.env"),
     ("zero_shot.py", ["task=push", "model=ground_truth", "checkpoint=pretrained:playground"],
      "checkpoint must be unset with model=ground_truth"),
-    ("zero_shot.py", ["task=push"], "or set model=ground_truth"),
+    ("zero_shot.py", ["task=push"], "(checkpoint=RUN_DIR, a checkpoint file or pretrained:NAME) or model=ground_truth"),
     ("zero_shot.py", ["task=push", "model=ground_truth", "planner.matmul_dtype=bfloat16"],
      "float32 with model=ground_truth"),
 ])
