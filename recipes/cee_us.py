@@ -221,8 +221,10 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         # env's scripted explorer (interaction-rich data): the same loop, no planning.
         if cfg.policy == "icem":
             policy = collection.PlanningPolicy(planner, model, reward)
+        elif cfg.policy == "scripted":
+            policy = make_scripted_explorer(cfg.env.name, seed=cfg.seed)
         else:
-            policy = make_scripted_explorer(cfg.env.name, seed=cfg.seed) if cfg.policy == "scripted" else None
+            policy = None
         planning = isinstance(policy, collection.PlanningPolicy)
         remaining_rounds = (cfg.env.iterations - iteration) * rounds_per_iteration - rounds
         collector = None

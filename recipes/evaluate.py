@@ -142,14 +142,15 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
     total = sum(e.steps for e in episodes)
     progress = tqdm(total=total, initial=total - sum(e.steps for e in todo),
                     desc="zero-shot episodes", unit="step")
-    played, finished_steps = 0, total - sum(e.steps for e in todo)
+    steps_of = {e.key: e.steps for e in todo}
+    count, finished_steps = 0, progress.n
     try:
         for row in play(todo, cfg, on_step=lambda env_, td: progress.update(1)):
             evaluation.append_result(results_file, {**row, "settings": fingerprint})
-            played += 1
-            finished_steps += next(e.steps for e in todo if e.key == row["key"])
+            count += 1
+            finished_steps += steps_of[row["key"]]
             progress.update(finished_steps - progress.n)  # settled episodes stop early
-            progress.set_postfix_str(f"{played}/{len(todo)} episodes played")
+            progress.set_postfix_str(f"{count}/{len(todo)} episodes played")
     except KeyboardInterrupt:
         progress.close()
         raise utils.ConfigError(f"stopped: the finished episodes are in {results_file}; "
