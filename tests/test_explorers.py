@@ -116,3 +116,25 @@ def test_scripted_free_play_stopped_mid_episode_resumes_exactly(tmp_path, monkey
         run_in_process(run_dir, "policy=scripted")
     assert run_in_process(run_dir, "policy=scripted") is None
     assert_same_run(full, run_dir)
+
+
+def test_each_explorer_setting_changes_what_it_does():
+    env = TransformedEnv(PlaygroundEnv(seed=0), InitTracker())
+    quiet = env.rollout(10, PlaygroundPusher(noise_std=0.0))["action"]
+    env.set_seed(0)
+    noisy = env.rollout(10, PlaygroundPusher(noise_std=0.3))["action"]
+    assert not torch.equal(quiet, noisy)
+    wanderer = PlaygroundPusher(wander_prob=1.0)
+    env.set_seed(0)
+    env.rollout(2, wanderer)
+    assert wanderer._states[0]["phase"] == "wander"
+    # CONSTRUCTION: only the knock skill (4 legs, fingers closed from the start).
+    knocker = ConstructionHandler(skill_probs=(0.0, 1.0, 0.0))
+    cenv = TransformedEnv(ConstructionEnv(num_blocks=2, seed=0), InitTracker())
+    cenv.rollout(1, knocker)
+    assert len(knocker._states[0]["plan"]) == 4 and knocker._states[0]["plan"][0].fingers == -1.0
+    # ROBODESK: only button presses (3 legs).
+    presser = DeskExplorer(skills={"press_button": 1.0})
+    denv = TransformedEnv(RoboDeskEnv(seed=0), InitTracker())
+    denv.rollout(1, presser)
+    assert len(presser._states[0]["plan"]) == 3
