@@ -20,9 +20,9 @@ part) into ``output_dir``. The config is ``configs.AnalyseConfig``.
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -37,6 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from ceeus_torchrl.analysis.plots import plot_multistep_error
+from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.metrics import (
     error_table,
     heldout_state_error,
@@ -45,6 +46,8 @@ from ceeus_torchrl.metrics import (
 from ceeus_torchrl.models import checkpoint_path, load_world_model
 from ceeus_torchrl.models.presets import ENV_DIMS
 from ceeus_torchrl.tasks import get_task
+
+import utils
 
 configs.register_analyse()
 
@@ -79,19 +82,19 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
             path = checkpoint_path(spec)
             model = load_world_model(path, map_location=device).eval()
         except ValueError as err:  # CheckpointError: missing, corrupt, another kind of file
-            raise utils.ConfigError(f"checkpoint error: {err}") from None
+            raise ConfigError(f"checkpoint error: {err}") from None
         models.append((spec, path, model))
         envs[spec] = model_env(model)
     if len(set(envs.values())) != 1 or None in envs.values():
         listed = ", ".join(f"{spec}: {env or 'unknown env'}" for spec, env in envs.items())
-        raise utils.ConfigError(f"config error: checkpoints: all checkpoints must be of one env "
+        raise ConfigError(f"config error: checkpoints: all checkpoints must be of one env "
                                 f"(the same held-out set), got {listed}")
     env = next(iter(envs.values()))
     task = get_task(env, "free_play")
     env_kwargs = {}
     fixed = {m.config.get("num_objects") for _, _, m in models} - {None}
     if len(fixed) > 1 or (fixed and next(iter(fixed)) != task.num_objects and env != "construction"):
-        raise utils.ConfigError(
+        raise ConfigError(
             f"config error: checkpoints: MLP models of {sorted(fixed)} objects; the {env} "
             f"held-out set has {task.num_objects}")
     if fixed and next(iter(fixed)) != task.num_objects:  # CONSTRUCTION: the MLP's block count
@@ -99,7 +102,7 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
     labels = cfg.labels or [f"{'MLP' if 'MLP' in m.config.get('class', '') else 'GNN'}: {spec}"
                             for spec, _, m in models]
     if len(set(labels)) != len(labels):
-        raise utils.ConfigError(f"config error: labels: must be distinct, got {labels}")
+        raise ConfigError(f"config error: labels: must be distinct, got {labels}")
 
     episodes, horizon = cfg.resolved("episodes"), cfg.resolved("horizon")
     length = cfg.resolved("episode_length")
@@ -111,7 +114,7 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
     heldout = task.heldout_episodes(episodes, cfg.seed, **env_kwargs)
     data_seconds = time.perf_counter() - start
     if heldout.batch_size[-1] < horizon:
-        raise utils.ConfigError(f"config error: horizon: {horizon} is longer than the held-out "
+        raise ConfigError(f"config error: horizon: {horizon} is longer than the held-out "
                                 f"episodes ({heldout.batch_size[-1]} steps)")
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
 

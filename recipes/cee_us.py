@@ -27,9 +27,9 @@ planner after ``planner.profile``).
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -41,25 +41,26 @@ import sys
 import time
 from pathlib import Path
 
-import collection
 import configs
 import hydra
-import progress
-import stopping
 import torch
-import video
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from ceeus_torchrl import builders, collection, runs, video
 from ceeus_torchrl.analysis import heatmaps
 from ceeus_torchrl.analysis.plots import plot_free_play
+from ceeus_torchrl.envs import make_env
+from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.explorers import make_scripted_explorer
 from ceeus_torchrl.metrics import heldout_state_error
 from ceeus_torchrl.tasks import get_task
 from ceeus_torchrl.tasks.base import FreePlayTask
+
+import utils
 
 # The schema and the env / model options, generated from the library's registries.
 configs.register_free_play()
@@ -72,22 +73,22 @@ def main(raw: DictConfig) -> None:
     # Hydra has created it; it is removed again if the run fails before writing to it.
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     overrides = list(HydraConfig.get().overrides.task)  # this command line's key=value list
-    with utils.one_line_errors(run_dir), stopping.StopSignals() as stop:
+    with utils.one_line_errors(run_dir), runs.StopSignals() as stop:
         free_play(raw, run_dir, overrides, stop)
 
 
 def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
-              stop: stopping.StopSignals) -> None:
+              stop: runs.StopSignals) -> None:
     # ---------------------------------------------------------------- which run
     if raw.resume == "latest":  # the newest run of this env and model next to output_dir
         if HydraConfig.get().mode == RunMode.MULTIRUN:
-            raise utils.ConfigError("config value resume=latest is invalid with --multirun: "
+            raise ConfigError("config value resume=latest is invalid with --multirun: "
                                     "give each job's output_dir")
         reward = raw.intrinsic_reward.name
         found = utils.latest_run(run_dir.parent, raw.env.name, raw.model.name, reward)
         if found is None:
             which = "" if reward == "disagreement" else f" intrinsic_reward={reward}"
-            raise utils.ConfigError(
+            raise ConfigError(
                 f"resume=latest: {run_dir.parent} holds no {raw.env.name} {raw.model.name}"
                 f"{which} run with a checkpoint")
         utils.remove_if_empty(run_dir)
@@ -95,24 +96,24 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         # env=, model= and intrinsic_reward= picked the run; its own settings are kept.
         overrides = [o for o in overrides
                      if not configs.named_keys([o]) & {"env", "model", "intrinsic_reward"}]
-    resume = utils.find_resume_state(run_dir)
+    resume = runs.find_resume_state(run_dir)
     resume_state, restarted = None, False
     if resume is not None:
         if raw.resume is False:
-            raise utils.ConfigError(
+            raise ConfigError(
                 f"config value resume=false is invalid: {run_dir} already holds a run; "
                 "resume it (resume=auto or true) or choose another output_dir"
             )
-        resume_state = utils.read_resume_state(resume)
+        resume_state = runs.read_resume_state(resume)
         # The run's own saved config (its planner as resolved when it started).
         cfg = utils.resumed_config(raw, resume_state["config"], overrides)
         done = resume_state["iteration"] + bool((resume_state.get("partial") or {}).get("rounds"))
         if cfg.env.iterations < done:
-            raise utils.ConfigError(
+            raise ConfigError(
                 f"config value env.iterations={cfg.env.iterations} is invalid: the run in "
                 f"{run_dir} has done {done} iterations (more extend it)")
     elif raw.resume is True:
-        raise utils.ConfigError(f"resume=true but {run_dir} holds no checkpoint to resume from")
+        raise ConfigError(f"resume=true but {run_dir} holds no checkpoint to resume from")
     else:
         # Checked (exits naming the key of a bad value), its planner resolved once for
         # planner.profile: config.yaml, the hparams and the resume state hold the planner
@@ -120,7 +121,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         cfg = utils.new_run_config(raw, overrides)
         restarted = (run_dir / "config.yaml").is_file()  # killed before its first checkpoint
     if cfg.video:
-        utils.require_rendering("video=true")
+        video.require_rendering("video=true")
     if cfg.collector.name == "ray":
         collection.require_ray()
     if cfg.num_threads is not None:
@@ -135,16 +136,16 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         if restarted:
             log.warning("%s holds a run that stopped before its first checkpoint: "
                         "starting it again from the beginning", run_dir)
-            utils.truncate_csv_logs(run_dir / "logs", 0)
+            runs.truncate_csv_logs(run_dir / "logs", 0)
         try:
             run(cfg, run_dir, resume, resume_state, device, stop)
-        except stopping.StopRequested:  # during set-up (run saves a stop of its loop itself)
+        except runs.StopRequested:  # during set-up (run saves a stop of its loop itself)
             log.info("stopped during set-up: nothing new to save")
             raise SystemExit(stop.exit_status) from None
 
 
 def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_state: dict | None,
-        device: torch.device, stop: stopping.StopSignals) -> None:
+        device: torch.device, stop: runs.StopSignals) -> None:
     utils.seed_everything(cfg.seed)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
     single = cfg.collector.name == "single"
@@ -164,13 +165,13 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
         env = collection.make_collection_env(cfg.env.name, device=device, seed=cfg.seed,
                                              num_envs=cfg.env.num_envs if single else 1,
                                              max_episode_steps=episode_length, **cfg.env.env_kwargs())
-        model = utils.make_world_model(cfg.model, env).to(device)
-        trainer = utils.make_trainer(cfg.model.train, model, seed=cfg.seed)
+        model = builders.make_world_model(cfg.model, env).to(device)
+        trainer = builders.make_trainer(cfg.model.train, model, seed=cfg.seed)
         # The ensemble's disagreement, or (intrinsic_reward=rnd) an RND module with its
         # own trainer, trained after the world model in every iteration.
-        reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
-        rnd_trainer = utils.make_rnd_trainer(cfg.intrinsic_reward, reward, seed=cfg.seed)
-        planner = utils.make_planner(cfg.planner.icem(), env, model, reward,
+        reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
+        rnd_trainer = builders.make_rnd_trainer(cfg.intrinsic_reward, reward, seed=cfg.seed)
+        planner = builders.make_planner(cfg.planner.icem(), env, model, reward,
                                      seed=cfg.seed, compile=cfg.planner.compile,
                                      matmul_dtype=cfg.planner.matmul_dtype)
         # The live storage starts empty; a resumed run refills it from its checkpoint.
@@ -184,13 +185,13 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                                             max_episode_steps=episode_length,
                                             **cfg.env.env_kwargs())
 
-        at = utils.Resumed(iteration=0, rounds=0, stats={}, history=[], logger_state=None,
+        at = runs.Resumed(iteration=0, rounds=0, stats={}, history=[], logger_state=None,
                            planner_state=None)
         if resume_state is not None:
-            at = utils.load_resume_state(resume, resume_state, model=model, trainer=trainer,
+            at = runs.load_resume_state(resume, resume_state, model=model, trainer=trainer,
                                          reward=reward, rnd_trainer=rnd_trainer,
                                          env=env if single else None, buffer=buffer)
-            utils.truncate_csv_logs(run_dir / "logs", at.iteration)
+            runs.truncate_csv_logs(run_dir / "logs", at.iteration)
             log.info("resuming after %d iterations%s", at.iteration,
                      f" and {at.rounds} of {rounds_per_iteration} rounds of episodes"
                      if at.rounds else "")
@@ -201,7 +202,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             seed = collection.stream_seed(cfg.seed, iteration, rounds)
             env.set_seed(seed)
             planner.set_seed(seed)
-        logger = utils.make_logger(cfg, run_dir, at.logger_state)
+        logger = runs.make_logger(cfg.logger, run_dir, at.logger_state, wandb=cfg.wandb)
         if iteration == 0 and rounds == 0:
             logger.log_hparams(utils.hparams(cfg))
 
@@ -209,8 +210,8 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             rnd_steps = 0 if rnd_trainer is None else rnd_trainer.steps_per_fit(transitions)
             return trainer.steps_per_fit(transitions) + rnd_steps
 
-        eta = progress.EtaModel(steps_per_iteration, cfg.env.iterations, steps_per_fit)
-        bar = progress.RunProgress(eta, f"{cfg.method} {cfg.env.name}", steps_done=len(buffer),
+        eta = runs.EtaModel(steps_per_iteration, cfg.env.iterations, steps_per_fit)
+        bar = runs.RunProgress(eta, f"{cfg.method} {cfg.env.name}", steps_done=len(buffer),
                                    trained=iteration)
 
         def after_env_step(envs: int) -> None:  # in-process collection: every step
@@ -232,20 +233,24 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             if single:
                 env.append_transform(collection.StepHook(after_env_step))
             specs = None if single else collection.worker_specs(
-                cfg, env, policy, seed=seed, device=device)
+                env, policy, env=cfg.env, workers=cfg.collector.workers,
+                threads=cfg.collector.worker_threads, seed=seed, device=device,
+                model=cfg.model, planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
             collector = collection.make_collector(
-                cfg, env=env if single else None, policy=policy, specs=specs, device=device,
-                frames_per_batch=round_steps, total_frames=remaining_rounds * round_steps)
+                cfg.collector, env=env if single else None, policy=policy, specs=specs,
+                device=device, frames_per_batch=round_steps,
+                total_frames=remaining_rounds * round_steps, num_threads=cfg.num_threads,
+                ray=cfg.ray)
         if at.planner_state is not None:  # after the collector, which calls the policy once
             planner.load_planning_state(at.planner_state)
 
     # What a stop saves: the generators as the next round starts (those of this process's
     # envs and planner; a scaled-out run's live in its workers), the finished rounds.
     local = (env, planner) if single else (None, None)
-    boundary = utils.rng_snapshot(*local)
+    boundary = runs.rng_snapshot(*local)
     stats = collection.CollectionStats(at.stats)
     saved_at = (iteration, rounds) if resume_state is not None else None
-    probe = utils.base_envs(env)[0]  # the metrics' env constants
+    probe = collection.base_envs(env)[0]  # the metrics' env constants
     fingerprint = collection.weights_fingerprint(model, reward) if planning else None
     rounds_iter = iter(collector) if collector is not None else None
     try:
@@ -261,7 +266,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                 buffer.extend(collection.flat_transitions(data).cpu())
                 rounds += 1
                 bar.collected(len(buffer), data.numel(), seconds)
-                boundary = utils.rng_snapshot(*local)
+                boundary = runs.rng_snapshot(*local)
                 continue
 
             # ---------------------------------------------- train on all data so far
@@ -275,7 +280,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                 with stop.immediate(), utils.torch_threads(cfg.model.train.num_threads):
                     result = trainer.fit(buffer, held_out=heldout)  # the workers wait meanwhile
                     rnd_result = rnd_trainer.fit(buffer) if rnd_trainer else None
-            except stopping.StopRequested:
+            except runs.StopRequested:
                 for (module, fitter), (weights, fitter_state) in zip(learners, before, strict=True):
                     module.load_state_dict(weights)
                     fitter.load_state_dict(fitter_state)
@@ -296,9 +301,9 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             heldout_error = {} if heldout is None else heldout_state_error(model, heldout)
             metrics = {
                 **{f"interaction/{k}": v for k, v in interaction.items()},
-                **utils.train_metrics(result),
+                **runs.train_metrics(result),
                 **heldout_error,
-                **utils.rnd_metrics(rnd_result),
+                **runs.rnd_metrics(rnd_result),
                 **stats.metrics(),
                 "time/training": train_time,
                 "buffer_size": len(buffer),
@@ -307,13 +312,13 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             history.append({"iteration": iteration, **metrics, "weights_fingerprint": planned_with})
             for name, value in metrics.items():
                 logger.log_scalar(name, value, step=iteration)
-            log.info(progress.iteration_line(iteration, cfg.env.iterations, metrics,
+            log.info(runs.iteration_line(iteration, cfg.env.iterations, metrics,
                                              bar.remaining()))
             iteration, rounds, stats = iteration + 1, 0, collection.CollectionStats()
-            boundary = utils.rng_snapshot(*local)
+            boundary = runs.rng_snapshot(*local)
             last = iteration == cfg.env.iterations
             if last or iteration % cfg.checkpoint_every == 0:
-                utils.save_checkpoint(run_dir, iteration, config=cfg, history=history, model=model,
+                runs.save_checkpoint(run_dir, iteration, config=cfg, history=history, model=model,
                                       trainer=trainer, reward=reward, rnd_trainer=rnd_trainer,
                                       rng=boundary, buffer=buffer, logger=logger)
                 saved_at = (iteration, 0)
@@ -327,7 +332,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
                         seed=cfg.heldout_seed, env_kwargs=cfg.env.env_kwargs(),
                         title=f"{cfg.method}, {cfg.env.name}, after iteration {iteration}",
                         bin_size=cfg.heatmap_bin_size)
-    except stopping.StopRequested:
+    except runs.StopRequested:
         bar.close()
         if collector is not None:
             collection.shutdown_collector(collector)
@@ -335,7 +340,7 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
             log.info("stopped before the first round of episodes finished: nothing to save")
         else:
             if saved_at != (iteration, rounds):  # the state the next round starts from
-                utils.save_checkpoint(
+                runs.save_checkpoint(
                     run_dir, iteration, config=cfg, history=history, model=model, trainer=trainer,
                     reward=reward, rnd_trainer=rnd_trainer, rng=boundary, buffer=buffer,
                     logger=logger,
@@ -352,13 +357,13 @@ def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_
 
     if cfg.video and not stop.requested:
         # One env: the batched env's first, or a fresh one where workers collected.
-        video_env = env if env.batch_size == () else utils.make_env(
+        video_env = env if env.batch_size == () else make_env(
             cfg.env.name, "free_play", device=device, seed=seed,
             max_episode_steps=episode_length, **cfg.env.env_kwargs())
         try:
             written = video.record_video(video_env, planner, cfg.video_steps,
                                          run_dir / "free_play", logger)
-        except stopping.StopRequested:  # the run itself is complete and saved
+        except runs.StopRequested:  # the run itself is complete and saved
             log.info("stopped while recording the video: no video written")
             raise SystemExit(stop.exit_status) from None
         log.info("video: %s", written)

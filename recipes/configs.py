@@ -27,303 +27,30 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
-from ceeus_torchrl.envs.construction import MAX_BLOCKS
-from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
-from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble, training_preset
-from ceeus_torchrl.models.layers import INIT_MODES
-from ceeus_torchrl.models.presets import NORMALIZER_MODES
+from ceeus_torchrl.envs.factory import object_kwargs, object_range
+from ceeus_torchrl.evaluation.episodes import TaskSpec
+from ceeus_torchrl.models import training_preset
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.planners.icem import MATMUL_DTYPES
 from ceeus_torchrl.rewards import RNDReward, RNDTrainer
-from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
+from ceeus_torchrl.runs.methods import method_name
+from ceeus_torchrl.sections import (
+    COLLECTORS,
+    ENV_SECTIONS,
+    INTRINSIC_REWARDS,
+    MODELS,
+    CollectorSection,
+    DisagreementSection,
+    PlannerSection,
+    RaySection,
+    RNDSection,
+    WandbSection,
+    at_least,
+    one_of,
+    require,
+)
 from ceeus_torchrl.tasks import Task, get_task, task_names
 from ceeus_torchrl.tasks.base import ENVS, FreePlayTask
-from ceeus_torchrl.tasks.desk import NUM_ENTITIES
-
-
-def _require(section: object, ok: bool, name: str, expected: str) -> None:
-    """Raise ``ValueError`` naming the field, in :class:`ICEMConfig`'s format."""
-    if not ok:
-        value = getattr(section, name)
-        raise ValueError(f"{type(section).__name__}.{name} must be {expected}, got {value!r}")
-
-
-def _at_least(section: object, minimum: int, *names: str) -> None:
-    for name in names:
-        _require(section, getattr(section, name) >= minimum, name, f">= {minimum}")
-
-
-def _one_of(section: object, name: str, choices: tuple[Any, ...]) -> None:
-    _require(section, getattr(section, name) in choices, name,
-             "one of " + ", ".join(repr(c) for c in choices))
-
-
-# ------------------------------------------------------------------ sections
-@dataclass(frozen=True)
-class PlannerSection(ICEMConfig):
-    """:class:`ICEMConfig` plus the two device options of :class:`ICEMPlanner`."""
-
-    compile: bool = True
-    """torch.compile the imagined step (CPU: ~2x faster after a 20-30 s compile)."""
-    matmul_dtype: str = "float32"
-    """``bfloat16``: the world model's hidden GEMMs in bf16 while planning (not the paper's)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _one_of(self, "matmul_dtype", tuple(MATMUL_DTYPES))
-
-    def icem(self) -> ICEMConfig:
-        """The :class:`ICEMConfig` fields alone."""
-        return ICEMConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ICEMConfig)})
-
-
-@dataclass
-class EnvSection:
-    """The free-play env and loop sizes (Table S1); the options come from the registry.
-
-    ``num_envs`` (K) envs step side by side in one batched TorchRL env
-    (``SerialEnv``) and the planner plans for all K in ONE batched iCEM call
-    per step; each env has its own seed and its own planner generator, and
-    every episode is full length, so the data are those of K sequential
-    episodes. The default 1 is the paper's protocol (one episode at a time).
-    ``episodes_per_iteration`` must be a multiple of K.
-    """
-
-    name: str = MISSING
-    episode_length: int = MISSING
-    episodes_per_iteration: int = MISSING
-    iterations: int = MISSING
-    num_envs: int = 1
-
-    def __post_init__(self) -> None:
-        _at_least(self, 1, "episode_length", "episodes_per_iteration", "iterations", "num_envs")
-        _require(self, self.episodes_per_iteration % self.num_envs == 0, "num_envs",
-                 f"a divisor of episodes_per_iteration ({self.episodes_per_iteration})")
-
-    def env_kwargs(self) -> dict[str, Any]:
-        """The env constructor's object arguments."""
-        raise NotImplementedError
-
-
-@dataclass
-class PlaygroundSection(EnvSection):
-    objects: list[str] = MISSING
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _require(self, 1 <= len(self.objects) <= MAX_OBJECTS
-                 and all(o in VALID_OBJECT_TYPES for o in self.objects), "objects",
-                 f"1 to {MAX_OBJECTS} object types out of "
-                 + ", ".join(repr(o) for o in VALID_OBJECT_TYPES))
-
-    def env_kwargs(self) -> dict[str, Any]:
-        return {"objects": list(self.objects)}
-
-
-@dataclass
-class ConstructionSection(EnvSection):
-    num_blocks: int = MISSING
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _require(self, 1 <= self.num_blocks <= MAX_BLOCKS, "num_blocks", f"in 1..{MAX_BLOCKS}")
-
-    def env_kwargs(self) -> dict[str, Any]:
-        return {"num_blocks": self.num_blocks}
-
-
-@dataclass
-class RoboDeskSection(EnvSection):
-    """ROBODESK has one fixed scene (eight entities): no object arguments."""
-
-    def env_kwargs(self) -> dict[str, Any]:
-        return {}
-
-
-ENV_SECTIONS: dict[str, type[EnvSection]] = {
-    "playground": PlaygroundSection, "construction": ConstructionSection,
-    "robodesk": RoboDeskSection,
-}
-
-
-@dataclass
-class TrainSection:
-    """:class:`~ceeus_torchrl.models.EnsembleTrainer` settings (``training_preset``)."""
-
-    lr: float = MISSING
-    weight_decay: float = MISSING
-    batch_size: int = MISSING
-    epochs: int = MISSING
-    normalizer_mode: str = MISSING  # running | full_buffer
-    adam_eps: float = MISSING
-    compile: bool = True
-    """torch.compile the training step (same losses; ~1.5-2x faster on a CPU after a
-    5-60 s compile in the first training call, CUDA graphs on a GPU)."""
-    num_threads: int | None = None
-    """torch threads while training; ``None``: the recipe's ``num_threads``. The
-    collectors' workers wait while the model trains, so with W workers on W free
-    cores ``W`` threads use them (``bench_training.py``: 1.4-1.85x at 2 threads)."""
-
-    def __post_init__(self) -> None:
-        _at_least(self, 1, "batch_size", "epochs")
-        _require(self, self.lr > 0, "lr", "> 0")
-        _require(self, self.weight_decay >= 0, "weight_decay", ">= 0")
-        _require(self, self.adam_eps > 0, "adam_eps", "> 0")
-        _one_of(self, "normalizer_mode", NORMALIZER_MODES)
-        if self.num_threads is not None:
-            _at_least(self, 1, "num_threads")
-
-
-@dataclass
-class ModelSection:
-    """The world-model ensemble (Tables S2, S7)."""
-
-    name: str = MISSING
-    hidden: int = MISSING
-    num_layers: int = MISSING
-    ensemble_size: int = MISSING
-    init: str = MISSING  # truncated_normal | original_untruncated
-    train: TrainSection = MISSING
-
-    def __post_init__(self) -> None:
-        _at_least(self, 1, "hidden", "num_layers")
-        _one_of(self, "init", INIT_MODES)
-        # intrinsic_reward=disagreement needs two (FreePlayConfig checks it).
-        _at_least(self, 1, "ensemble_size")
-
-
-@dataclass
-class GNNSection(ModelSection):
-    message_passing_rounds: int = MISSING
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _one_of(self, "name", ("gnn",))
-        _at_least(self, 1, "message_passing_rounds")
-
-
-@dataclass
-class MLPSection(ModelSection):
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _one_of(self, "name", ("mlp",))
-
-
-MODELS: dict[str, tuple[type[ModelSection], type]] = {
-    "gnn": (GNNSection, GNNEnsemble), "mlp": (MLPSection, MLPEnsemble),
-}
-
-
-@dataclass
-class IntrinsicRewardSection:
-    """The planner's free-play reward (``intrinsic_reward=disagreement|rnd``)."""
-
-    name: str = MISSING
-
-
-@dataclass
-class DisagreementSection(IntrinsicRewardSection):
-    """CEE-US: the ensemble's disagreement (:class:`EnsembleDisagreementReward`)."""
-
-    name: str = "disagreement"
-    disagreement: str = "std"  # std (the original) | var
-    space: str = "raw"  # raw (the original) | normalized
-
-    def __post_init__(self) -> None:
-        _one_of(self, "name", ("disagreement",))
-        _one_of(self, "disagreement", DISAGREEMENT_KINDS)
-        _one_of(self, "space", DISAGREEMENT_SPACES)
-
-
-@dataclass
-class RNDSection(IntrinsicRewardSection):
-    """The GNN + RND / MLP + RND baselines: a separate RND module's bonus
-    (:class:`RNDReward`, trained by :class:`RNDTrainer` after the world model in
-    every iteration). The option also sets ``model.ensemble_size=1``: the
-    original plans with a single model, not an ensemble, in these baselines."""
-
-    name: str = "rnd"
-    hidden: int = MISSING
-    num_hidden_layers: int = MISSING
-    rep_dim: int = MISSING
-    obs_clip: float = MISSING
-    lr: float = MISSING
-    batch_size: int = MISSING
-    epochs: int = MISSING
-
-    def __post_init__(self) -> None:
-        _one_of(self, "name", ("rnd",))
-        _at_least(self, 1, "hidden", "num_hidden_layers", "rep_dim", "batch_size", "epochs")
-        _require(self, self.obs_clip > 0, "obs_clip", "> 0")
-        _require(self, self.lr > 0, "lr", "> 0")
-
-    def reward_kwargs(self) -> dict[str, Any]:
-        """The :class:`RNDReward` network settings."""
-        return {k: getattr(self, k) for k in ("hidden", "num_hidden_layers", "rep_dim", "obs_clip")}
-
-    def trainer_kwargs(self) -> dict[str, Any]:
-        """The :class:`RNDTrainer` settings."""
-        return {k: getattr(self, k) for k in ("lr", "batch_size", "epochs")}
-
-
-INTRINSIC_REWARDS: dict[str, type[IntrinsicRewardSection]] = {
-    "disagreement": DisagreementSection, "rnd": RNDSection,
-}
-
-
-@dataclass
-class WandbSection:
-    project: str = "ceeus_torchrl"
-    mode: str = "online"
-
-    def __post_init__(self) -> None:
-        _one_of(self, "mode", ("online", "offline", "disabled"))
-
-
-COLLECTORS = ("single", "multisync", "ray")
-"""The ``collector`` options: this process, local worker processes, Ray actors."""
-
-
-@dataclass
-class CollectorSection:
-    """Who collects the free-play episodes (``collector=single|multisync|ray``).
-
-    ``single``: TorchRL's ``Collector`` in the recipe's process (the default;
-    exact resume). ``multisync``: TorchRL's ``MultiSyncCollector``,
-    ``workers`` local processes. ``ray``: TorchRL's ``RayCollector``,
-    ``workers`` Ray actors (``ray`` section; ``pip install -e ".[distributed]"``).
-    Every worker plans a batch of ``env.num_envs`` envs with its own env and
-    planner seeds and receives the ensemble's weights and normalisers after
-    every training phase. Each worker runs ``worker_threads`` torch threads
-    (default 1: workers share the cores, one thread each is never slower
-    under load than more).
-    """
-
-    name: str = "single"
-    workers: int = 1
-    worker_threads: int = 1
-
-    def __post_init__(self) -> None:
-        _one_of(self, "name", COLLECTORS)
-        _at_least(self, 1, "workers", "worker_threads")
-        if self.name == "single":
-            _require(self, self.workers == 1, "workers",
-                     "1 with collector=single (collector=multisync or ray scales out)")
-
-
-@dataclass
-class RaySection:
-    """The Ray cluster of ``collector=ray``."""
-
-    address: str | None = None
-    """``None``: start a local Ray on 127.0.0.1 (no dashboard, no usage stats);
-    else an existing cluster: ``auto`` (the one ``ray start`` runs on this
-    machine) or ``HEAD_IP:6379``."""
-
-    def __post_init__(self) -> None:
-        if self.address is not None:
-            _require(self, bool(self.address.strip()), "address",
-                     "'auto', 'HOST:PORT' or null (a local cluster)")
 
 
 @dataclass
@@ -346,31 +73,12 @@ class RecipeConfig:
     output_dir: str = MISSING
 
     def __post_init__(self) -> None:
-        _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
+        require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
-        _at_least(self, 0, "seed")
-        _at_least(self, 1, "video_steps")
+        at_least(self, 0, "seed")
+        at_least(self, 1, "video_steps")
         if self.num_threads is not None:
-            _at_least(self, 1, "num_threads")
-
-
-def method_name(policy: str, model: str, intrinsic_reward: str = "disagreement") -> str:
-    """The paper's name of a free-play method.
-
-    Examples:
-        >>> method_name("icem", "gnn"), method_name("icem", "mlp"), method_name("random", "gnn")
-        ('CEE-US', 'MLP + iCEM', 'random exploration (GNN)')
-        >>> method_name("scripted", "gnn")
-        'scripted exploration (GNN)'
-        >>> method_name("icem", "gnn", "rnd"), method_name("icem", "mlp", "rnd")
-        ('GNN + RND', 'MLP + RND')
-    """
-    if policy in ("random", "scripted"):
-        return f"{policy} exploration ({model.upper()})"
-    if intrinsic_reward == "rnd":
-        return f"{model.upper()} + RND"
-    return "CEE-US" if model == "gnn" else f"{model.upper()} + iCEM"
-
+            at_least(self, 1, "num_threads")
 
 
 @dataclass
@@ -404,20 +112,20 @@ class FreePlayConfig(RecipeConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _one_of(self, "policy", ("icem", "random", "scripted"))
+        one_of(self, "policy", ("icem", "random", "scripted"))
         if self.policy == "scripted":
             from ceeus_torchrl.explorers import SCRIPTED_EXPLORERS
 
-            _require(self, self.env.name in SCRIPTED_EXPLORERS, "policy",
+            require(self, self.env.name in SCRIPTED_EXPLORERS, "policy",
                      f"icem or random with env={self.env.name}: only "
                      f"{', '.join(SCRIPTED_EXPLORERS)} have a scripted explorer")
-        _one_of(self, "resume", ("auto", True, False, "latest"))
-        _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
-        _one_of(self, "wall_check", ("position", "original"))
-        _at_least(self, 1, "checkpoint_every", "plot_every")
-        _at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
+        one_of(self, "resume", ("auto", True, False, "latest"))
+        one_of(self, "logger", ("csv", "tensorboard", "wandb"))
+        one_of(self, "wall_check", ("position", "original"))
+        at_least(self, 1, "checkpoint_every", "plot_every")
+        at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
         if self.heatmap_bin_size is not None:
-            _require(self, self.heatmap_bin_size > 0, "heatmap_bin_size", "> 0 (metres) or null")
+            require(self, self.heatmap_bin_size > 0, "heatmap_bin_size", "> 0 (metres) or null")
         if self.heatmap_every:
             # Imported here: the heatmap module loads matplotlib, which start-up need not.
             from ceeus_torchrl.analysis.heatmaps import HEATMAP_ENVS
@@ -471,10 +179,10 @@ class TaskSection:
 
     def __post_init__(self) -> None:
         task = get_task(self.env, self.name)
-        _one_of(self, "reward_form", task.reward_forms)
-        _one_of(self, "success_form", task.success_forms)
+        one_of(self, "reward_form", task.reward_forms)
+        one_of(self, "success_form", task.success_forms)
         if self.episode_length is not None:
-            _at_least(self, 1, "episode_length")
+            at_least(self, 1, "episode_length")
 
 
 @dataclass
@@ -493,60 +201,27 @@ class ZeroShotConfig(RecipeConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _require(self, self.env == self.task.env, "env",
+        require(self, self.env == self.task.env, "env",
                  f"{self.task.env!r}, the env of task={self.task.name}")
         low, high = object_range(self.env)
-        _require(self, low <= self.num_objects <= high, "num_objects",
+        require(self, low <= self.num_objects <= high, "num_objects",
                  f"in {low}..{high}" if low < high else f"{low} in {self.env}")
-        _at_least(self, 1, "episodes")
-        _one_of(self, "model", ("learned", "ground_truth"))
+        at_least(self, 1, "episodes")
+        one_of(self, "model", ("learned", "ground_truth"))
         if self.model == "learned":
-            _require(self, self.checkpoint is not None, "checkpoint",
+            require(self, self.checkpoint is not None, "checkpoint",
                      "given (checkpoint=RUN_DIR, a checkpoint file or pretrained:NAME) "
                      "or model=ground_truth")
         else:
-            _require(self, self.checkpoint is None, "checkpoint",
+            require(self, self.checkpoint is None, "checkpoint",
                      "unset with model=ground_truth (the simulator is the model)")
-            _require(self.planner, self.planner.matmul_dtype == "float32", "matmul_dtype",
+            require(self.planner, self.planner.matmul_dtype == "float32", "matmul_dtype",
                      "float32 with model=ground_truth (the simulator has no GEMMs)")
 
     def task_spec(self) -> TaskSpec:
         """The task, object count and forms to play."""
         return TaskSpec(self.env, self.task.name, self.num_objects,
                         self.task.reward_form, self.task.success_form)
-
-
-def object_range(env: str) -> tuple[int, int]:
-    """The fewest and most objects (PLAYGROUND), blocks (CONSTRUCTION) or entities
-    (ROBODESK: always eight) an env holds."""
-    if env == "robodesk":
-        return NUM_ENTITIES, NUM_ENTITIES
-    return 1, MAX_OBJECTS if env == "playground" else MAX_BLOCKS
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """A zero-shot task to play: its env, name, object count, reward and success forms."""
-
-    env: str
-    task: str
-    num_objects: int
-    reward_form: str
-    success_form: str
-
-    def env_kwargs(self) -> dict[str, Any]:
-        """The env constructor's object, reward and success arguments."""
-        return {**object_kwargs(self.env, self.task, self.num_objects),
-                "reward_form": self.reward_form, "success_form": self.success_form}
-
-
-def object_kwargs(env: str, task: str, num_objects: int) -> dict[str, Any]:
-    """The env constructor's object argument for ``num_objects`` objects of ``task``."""
-    if env == "playground":
-        return {"objects": get_task(env, task).object_types(num_objects)}
-    if env == "construction":
-        return {"num_blocks": num_objects}
-    return {}  # ROBODESK: one fixed scene
 
 
 def _optional_fields(config: type) -> list[tuple[str, Any, Any]]:
@@ -600,20 +275,20 @@ class EvaluateConfig:
     output_dir: str = "runs/evaluate/${now:%Y%m%d-%H%M%S}"
 
     def __post_init__(self) -> None:
-        _require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play runs")
-        _require(self, len(self.tasks) > 0, "tasks", "a non-empty list such as [push, push:6]")
-        _at_least(self, 1, "episodes", "worker_threads")
-        _one_of(self, "forms", ("published", "paper"))
-        _require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+        require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play runs")
+        require(self, len(self.tasks) > 0, "tasks", "a non-empty list such as [push, push:6]")
+        at_least(self, 1, "episodes", "worker_threads")
+        one_of(self, "forms", ("published", "paper"))
+        require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'cpu', 'cuda' or 'cuda:N'")
         if self.seed is not None:
-            _at_least(self, 0, "seed")
+            at_least(self, 0, "seed")
         if self.episode_length is not None:
-            _at_least(self, 1, "episode_length")
-        _at_least(self, 1, "workers")
-        _one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
+            at_least(self, 1, "episode_length")
+        at_least(self, 1, "workers")
+        one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
         if self.env is not None:
-            _one_of(self, "env", ENVS)
+            one_of(self, "env", ENVS)
 
     @property
     def planner_settings(self) -> dict[str, Any]:
@@ -635,7 +310,7 @@ class BudgetedConfig:
     budget: str = "paper"
 
     def __post_init__(self) -> None:
-        _one_of(self, "budget", tuple(self.BUDGETS))
+        one_of(self, "budget", tuple(self.BUDGETS))
 
     def resolved(self, name: str) -> Any:
         """``name``'s value: as given, else the budget's (``None`` where it has none)."""
@@ -684,22 +359,22 @@ class AnalyseConfig(BudgetedConfig):
         from ceeus_torchrl.metrics.prediction_error import ERRORS, PREDICTIONS
 
         super().__post_init__()
-        _require(self, len(self.checkpoints) > 0, "checkpoints",
+        require(self, len(self.checkpoints) > 0, "checkpoints",
                  "a non-empty list of checkpoints, run directories or pretrained:NAME")
         if self.labels is not None:
-            _require(self, len(self.labels) == len(self.checkpoints), "labels",
+            require(self, len(self.labels) == len(self.checkpoints), "labels",
                      f"a list of {len(self.checkpoints)} names, one per checkpoint")
-        _one_of(self, "prediction", PREDICTIONS)
-        _one_of(self, "error", ERRORS)
-        _require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+        one_of(self, "prediction", PREDICTIONS)
+        one_of(self, "error", ERRORS)
+        require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'cpu', 'cuda' or 'cuda:N'")
-        _at_least(self, 0, "seed")
+        at_least(self, 0, "seed")
         for name in ("episodes", "episode_length", "horizon", "stride", "num_threads"):
             if getattr(self, name) is not None:
-                _at_least(self, 1, name)
+                at_least(self, 1, name)
         length, horizon = self.resolved("episode_length"), self.resolved("horizon")
         if length is not None:
-            _require(self, length >= horizon, "episode_length", f">= horizon ({horizon})")
+            require(self, length >= horizon, "episode_length", f">= horizon ({horizon})")
 
 
 def register_analyse() -> None:
@@ -722,8 +397,8 @@ class PlotsConfig:
     output_dir: str = "runs/plots/${now:%Y%m%d-%H%M%S}"
 
     def __post_init__(self) -> None:
-        _require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play run directories")
-        _one_of(self, "spread", ("minmax", "std"))
+        require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play run directories")
+        one_of(self, "spread", ("minmax", "std"))
 
 
 def register_plots() -> None:
@@ -788,19 +463,19 @@ class HeatmapConfig(BudgetedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _require(self, len(self.checkpoints) > 0, "checkpoints",
+        require(self, len(self.checkpoints) > 0, "checkpoints",
                  "a non-empty list of checkpoints, run directories or pretrained:NAME")
-        _at_least(self, 0, "seed")
-        _at_least(self, 1, "chunk_size")
+        at_least(self, 0, "seed")
+        at_least(self, 1, "chunk_size")
         for name in ("num_objects", "cells", "num_actions", "num_threads"):
             if getattr(self, name) is not None:
-                _at_least(self, 1, name)
+                at_least(self, 1, name)
         for name in ("bin_size", "half_extent"):
             if getattr(self, name) is not None:
-                _require(self, getattr(self, name) > 0, name, "> 0 (metres)")
-        _one_of(self, "velocity", ("zero", "recorded"))
-        _one_of(self, "reduction", ("mean", "max"))
-        _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
+                require(self, getattr(self, name) > 0, name, "> 0 (metres)")
+        one_of(self, "velocity", ("zero", "recorded"))
+        one_of(self, "reduction", ("mean", "max"))
+        require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 
@@ -839,8 +514,8 @@ class HERSection:
         from ceeus_torchrl.offline.data import HER_STRATEGIES
 
         if self.strategy is not None:
-            _one_of(self, "strategy", HER_STRATEGIES)
-        _at_least(self, 0, "replay_k")
+            one_of(self, "strategy", HER_STRATEGIES)
+        at_least(self, 0, "replay_k")
 
 
 @dataclass
@@ -892,30 +567,30 @@ class OfflineRLConfig(BudgetedConfig):
         from ceeus_torchrl.tasks.goals import GoalReachingTask
 
         super().__post_init__()
-        _one_of(self, "env", OFFLINE_RL_ENVS)
-        _require(self, len(self.tasks) > 0, "tasks", "a non-empty list of goal tasks")
+        one_of(self, "env", OFFLINE_RL_ENVS)
+        require(self, len(self.tasks) > 0, "tasks", "a non-empty list of goal tasks")
         goal_tasks = [n for n in task_names(self.env)
                       if isinstance(get_task(self.env, n), GoalReachingTask)]
         for name in self.tasks:
-            _require(self, name in goal_tasks, "tasks",
+            require(self, name in goal_tasks, "tasks",
                      f"a list of {self.env} goal tasks out of {', '.join(goal_tasks)}")
-        _require(self, len(set(self.tasks)) == len(self.tasks), "tasks", "a list without repeats")
-        _require(self, len(self.datasets) > 0, "datasets",
+        require(self, len(set(self.tasks)) == len(self.tasks), "tasks", "a list without repeats")
+        require(self, len(self.datasets) > 0, "datasets",
                  "a non-empty list of free-play run directories")
         if self.labels is not None:
-            _require(self, len(self.labels) == len(self.datasets)
+            require(self, len(self.labels) == len(self.datasets)
                      and len(set(self.labels)) == len(self.labels), "labels",
                      f"a list of distinct names, one per dataset ({len(self.datasets)})")
         for name in ("transitions", "steps", "eval_every", "eval_episodes", "test_episodes",
                      "patience", "num_threads"):
             if getattr(self, name) is not None:
-                _at_least(self, 1, name)
-        _at_least(self, 0, "seed", "eval_seed")
-        _one_of(self, "logger", ("csv", "tensorboard", "wandb"))
-        _require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
+                at_least(self, 1, name)
+        at_least(self, 0, "seed", "eval_seed")
+        one_of(self, "logger", ("csv", "tensorboard", "wandb"))
+        require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
         # PLAYGROUND's agent state is (x, y, vx, vy): no end effector to be relative to.
-        _require(self, not (self.relative_positions and self.env != "construction"),
+        require(self, not (self.relative_positions and self.env != "construction"),
                  "relative_positions", "null or false outside CONSTRUCTION (its blocks "
                  "relative to the end effector)")
 

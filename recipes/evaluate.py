@@ -23,9 +23,9 @@ line per method) and ``interaction_metrics.png``. The config is
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -33,14 +33,17 @@ import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import collection
 import configs
-import evaluation
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
+
+from ceeus_torchrl import collection, evaluation
+from ceeus_torchrl.errors import ConfigError
+
+import utils
 
 configs.register_evaluate()
 
@@ -105,9 +108,9 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
                                            episodes=cfg.episodes, seed=cfg.seed,
                                            episode_length=cfg.episode_length)
     except ValueError as err:
-        raise utils.ConfigError(f"config error: {err}") from None
+        raise ConfigError(f"config error: {err}") from None
     if not episodes:
-        raise utils.ConfigError("config error: tasks: no run can play these object counts "
+        raise ConfigError("config error: tasks: no run can play these object counts "
                                 "(the MLP baseline plays only its free-play count)")
 
     # Resume: the episodes already in episodes.jsonl, if played with these settings.
@@ -117,7 +120,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
     results_file = out_dir / "episodes.jsonl"
     done = evaluation.read_results(results_file)
     if any(r.get("settings") != fingerprint for r in done):
-        raise utils.ConfigError(
+        raise ConfigError(
             f"config error: {results_file} holds episodes played with other settings "
             "(forms, planner, seed, episode_length or matmul_dtype); choose another output_dir")
     # A task's own defaults may have changed since (its episode length, its published
@@ -127,7 +130,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
         row = played.get(e.key)
         if row is not None and (row.get("steps"), row.get("reward_form"), row.get("success_form")) \
                 != (e.steps, e.spec.reward_form, e.spec.success_form):
-            raise utils.ConfigError(
+            raise ConfigError(
                 f"config error: {results_file} holds {e.spec.task}:{e.spec.num_objects} episodes "
                 f"of {row.get('steps')} steps with the {row.get('reward_form')}/"
                 f"{row.get('success_form')} forms, not {e.steps} steps with "
@@ -153,7 +156,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
             progress.set_postfix_str(f"{count}/{len(todo)} episodes played")
     except KeyboardInterrupt:
         progress.close()
-        raise utils.ConfigError(f"stopped: the finished episodes are in {results_file}; "
+        raise ConfigError(f"stopped: the finished episodes are in {results_file}; "
                                 "the same command resumes") from None
     progress.close()
 

@@ -17,9 +17,9 @@ grid's min, max, mean and settings) into ``output_dir``. The config is
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -35,7 +35,11 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from ceeus_torchrl.analysis import heatmaps
+from ceeus_torchrl.envs import object_kwargs
+from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path, load_world_model
+
+import utils
 
 configs.register_heatmaps()
 
@@ -72,7 +76,7 @@ def checkpoint_files(spec: str, iterations: list[int] | None) -> list[tuple[Path
 def env_kwargs(env: str, cfg: configs.HeatmapConfig) -> dict[str, Any]:
     """The env's object arguments: ``num_objects``, else the first run's own, else the default."""
     if cfg.num_objects is not None:
-        return configs.object_kwargs(env, "free_play", cfg.num_objects)
+        return object_kwargs(env, "free_play", cfg.num_objects)
     for spec in cfg.checkpoints:
         saved = Path(spec) / "config.yaml"
         if Path(spec).is_dir() and saved.is_file():
@@ -95,17 +99,17 @@ def draw(raw: DictConfig, out_dir: Path) -> None:
         files = [f for spec in cfg.checkpoints for f in checkpoint_files(spec, cfg.iterations)]
         models = [load_world_model(f, map_location=device) for f, _ in files]
     except ValueError as err:  # CheckpointError too
-        raise utils.ConfigError(f"checkpoint error: {err}") from None
+        raise ConfigError(f"checkpoint error: {err}") from None
     envs = {m.checkpoint_extra.get("env") for m in models}
     if len(envs) != 1 or None in envs:
         named = ", ".join(f"{f} ({m.checkpoint_extra.get('env')})" for (f, _), m in zip(files, models, strict=True))
-        raise utils.ConfigError(f"checkpoint error: checkpoints must all be of one env, got {named}")
+        raise ConfigError(f"checkpoint error: checkpoints must all be of one env, got {named}")
     env_name = envs.pop()
     kwargs = env_kwargs(env_name, cfg)
     try:
         env = heatmaps.make_heatmap_env(env_name, seed=cfg.seed, **kwargs)
     except ValueError as err:
-        raise utils.ConfigError(f"config error: {err}") from None
+        raise ConfigError(f"config error: {err}") from None
     state = heatmaps.recorded_state(env)
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
 
@@ -125,7 +129,7 @@ def draw(raw: DictConfig, out_dir: Path) -> None:
         try:
             result = heatmaps.disagreement_heatmap(model, state, env=env, **settings)
         except (ValueError, RuntimeError) as err:  # e.g. an MLP of another object count
-            raise utils.ConfigError(f"checkpoint error: {file}: {str(err).splitlines()[0]}") from None
+            raise ConfigError(f"checkpoint error: {file}: {str(err).splitlines()[0]}") from None
         iteration = model.checkpoint_extra.get("iteration")
         result.meta.update({"checkpoint": str(file), "iteration": iteration})
         png = out_dir / f"heatmap_{index:02d}_{_slug(label)}.png"

@@ -27,9 +27,9 @@ and skips what is done.
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -44,9 +44,7 @@ from typing import Any
 import configs
 import hydra
 import numpy as np
-import stopping
 import torch
-from evaluation import mean_stderr
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
@@ -54,7 +52,10 @@ from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.envs import ENV_CLASSES
+from ceeus_torchrl.errors import ConfigError
+from ceeus_torchrl.evaluation import mean_stderr
 from ceeus_torchrl.models import CheckpointError, atomic_torch_save, read_checkpoint
 from ceeus_torchrl.offline import (
     CQLTrainer,
@@ -64,7 +65,10 @@ from ceeus_torchrl.offline import (
 )
 from ceeus_torchrl.offline.data import DESIRED_GOAL, OBSERVATION, make_goal_buffer
 from ceeus_torchrl.offline.evaluation import episode_seeds, evaluate_policy
+from ceeus_torchrl.sections import EnvSection
 from ceeus_torchrl.tasks import get_task
+
+import utils
 
 configs.register_offline_rl()
 log = logging.getLogger("cee_us")
@@ -78,27 +82,27 @@ SETTINGS_KEPT_ON_RESUME = ("device", "num_threads", "logger", "wandb", "output_d
 @hydra.main(version_base="1.3", config_path="config/offline", config_name="offline_rl")
 def main(raw: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(run_dir), stopping.StopSignals() as stop:
+    with utils.one_line_errors(run_dir), runs.StopSignals() as stop:
         offline_rl(configs.load(raw), run_dir, stop)
 
 
-def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: stopping.StopSignals) -> None:
+def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: runs.StopSignals) -> None:
     # ------------------------------------------------------------ the datasets
     datasets = [load_dataset(Path(d), cfg.env) for d in cfg.datasets]
     if len({json.dumps(d["env_kwargs"], sort_keys=True) for d in datasets}) > 1:
-        raise utils.ConfigError("config value datasets is invalid: the runs hold different "
+        raise ConfigError("config value datasets is invalid: the runs hold different "
                                 "objects (" + "; ".join(f"{d['path']}: {d['env_kwargs']}"
                                                         for d in datasets) + ")")
     size = cfg.transitions or min(len(d["transitions"]) for d in datasets)
     for d in datasets:
         if len(d["transitions"]) < size:
-            raise utils.ConfigError(
+            raise ConfigError(
                 f"config value transitions={size} is invalid: {d['path']} holds only "
                 f"{len(d['transitions'])} transitions")
     for d, label in zip(datasets, cfg.labels or dataset_labels(datasets), strict=True):
         d["label"] = label
     if len({safe_name(d["label"]) for d in datasets}) < len(datasets):
-        raise utils.ConfigError("config value labels is invalid: two labels give the same "
+        raise ConfigError("config value labels is invalid: two labels give the same "
                                 "folder name; give labels that differ in letters or digits")
     check_resumable(cfg, run_dir)
     check_same_data(run_dir, size, datasets)
@@ -118,7 +122,7 @@ def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: stopping.StopS
             for task in cfg.tasks:
                 for dataset in datasets:
                     results.append(train_and_test(cfg, task, dataset, size, device, run_dir, stop))
-        except stopping.StopRequested:
+        except runs.StopRequested:
             log.info("stopped; resume with: python %s output_dir=%s", sys.argv[0], run_dir)
             raise SystemExit(stop.exit_status) from None
         write_table(results, cfg, run_dir)
@@ -126,13 +130,13 @@ def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: stopping.StopS
 
 def load_dataset(path: Path, env: str) -> dict[str, Any]:
     """A free-play run's transitions, env objects and method name."""
-    saved, transitions = utils.free_play_data(path)
+    saved, transitions = runs.free_play_data(path)
     if saved["env"]["name"] != env:
-        raise utils.ConfigError(f"config value datasets is invalid: {path} is a "
+        raise ConfigError(f"config value datasets is invalid: {path} is a "
                                 f"{saved['env']['name']} run, not env={env}")
     kwargs = {k: v for k, v in saved["env"].items()
-              if k not in {f.name for f in dataclasses.fields(configs.EnvSection)}}
-    method = configs.method_name(saved["policy"], saved["model"]["name"],
+              if k not in {f.name for f in dataclasses.fields(EnvSection)}}
+    method = runs.method_name(saved["policy"], saved["model"]["name"],
                                  saved.get("intrinsic_reward", {}).get("name", "disagreement"))
     return {"path": str(path), "transitions": transitions, "env_kwargs": kwargs,
             "method": method, "seed": saved["seed"]}
@@ -144,7 +148,7 @@ def dataset_labels(datasets: list[dict[str, Any]]) -> list[str]:
     labels = [m if methods.count(m) == 1 else f"{m}, seed {d['seed']}"
               for m, d in zip(methods, datasets, strict=True)]
     if len(set(labels)) < len(labels):
-        raise utils.ConfigError("config value labels is needed: two datasets share a method and "
+        raise ConfigError("config value labels is needed: two datasets share a method and "
                                 "a seed; give labels=[...]")
     return labels
 
@@ -160,7 +164,7 @@ def check_resumable(cfg: configs.OfflineRLConfig, run_dir: Path) -> None:
               for k in sorted(saved.keys() | now.keys())
               if k.split(".")[0] not in SETTINGS_KEPT_ON_RESUME and saved.get(k) != now.get(k)]
     if differ:
-        raise utils.ConfigError("cannot resume the run in output_dir with different settings "
+        raise ConfigError("cannot resume the run in output_dir with different settings "
                                 "(start a new output_dir instead):\n  " + "\n  ".join(differ))
 
 
@@ -174,7 +178,7 @@ def check_same_data(run_dir: Path, size: int, datasets: list[dict[str, Any]]) ->
     """A resumed run trains on the data it started with (a free-play run may have grown)."""
     saved_file = run_dir / "datasets.json"
     if saved_file.is_file() and json.loads(saved_file.read_text()) != data_record(size, datasets):
-        raise utils.ConfigError(
+        raise ConfigError(
             f"cannot resume the run in output_dir: its datasets have changed since it started "
             f"(it recorded {saved_file.read_text().strip()}); start a new output_dir or give "
             "transitions= as the run had it")
@@ -187,7 +191,7 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[str, Any], size: int,
-                   device: torch.device, run_dir: Path, stop: stopping.StopSignals) -> dict[str, Any]:
+                   device: torch.device, run_dir: Path, stop: runs.StopSignals) -> dict[str, Any]:
     """Train CQL for one task on one dataset (or resume, or read the finished result)."""
     out = run_dir / task_name / safe_name(dataset["label"])
     if (out / "result.json").is_file():
@@ -224,9 +228,9 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, trainer)
         logger_state = state.pop("logger", None)  # the same logger goes on (a W&B run too)
-        utils.truncate_csv_logs(out / "logs", state["step"] + 1)
+        runs.truncate_csv_logs(out / "logs", state["step"] + 1)
         log.info("%s on %s: resuming at gradient step %d", task_name, dataset["label"], state["step"])
-    logger = utils.make_logger(cfg, out, logger_state)
+    logger = runs.make_logger(cfg.logger, out, logger_state, wandb=cfg.wandb)
 
     # ------------------------------------------------------------- train
     bar = tqdm(total=steps, initial=state["step"], desc=f"CQL {task_name} / {dataset['label']}",
@@ -259,12 +263,12 @@ def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[s
                 state["stopped_early"] = (cfg.patience is not None and state["stale"] >= cfg.patience
                                           and state["step"] < steps)
                 bar.set_postfix(success=f"{success:.2f}", best=f"{state['best']['success']:.2f}")
-                save_checkpoint(checkpoint, trainer, state, utils.logger_state(logger, cfg.logger))
+                save_checkpoint(checkpoint, trainer, state, runs.logger_state(logger, cfg.logger))
             stop.check()
-    except stopping.StopRequested:
+    except runs.StopRequested:
         bar.close()
         env.close()
-        save_checkpoint(checkpoint, trainer, state, utils.logger_state(logger, cfg.logger))
+        save_checkpoint(checkpoint, trainer, state, runs.logger_state(logger, cfg.logger))
         log.info("%s on %s: saved gradient step %d", task_name, dataset["label"], state["step"])
         raise
     bar.close()
@@ -324,7 +328,7 @@ def load_checkpoint(path: Path, trainer: CQLTrainer) -> dict[str, Any]:
         saved = read_checkpoint(path, CHECKPOINT_FORMAT, "ceeus_torchrl offline-RL checkpoint",
                                 keys=("step", "trainer", "torch_rng"))
     except CheckpointError as err:
-        raise utils.ConfigError(f"cannot resume: {err}") from None
+        raise ConfigError(f"cannot resume: {err}") from None
     trainer.load_state_dict(saved.pop("trainer"))
     torch.set_rng_state(saved.pop("torch_rng"))
     cuda = saved.pop("cuda_rng", None)

@@ -18,9 +18,9 @@ held-out state error where logged, time per part) and ``free_play.json``
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -36,6 +36,10 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from ceeus_torchrl.analysis.plots import plot_free_play
+from ceeus_torchrl.errors import ConfigError
+from ceeus_torchrl.runs import find_resume_state, method_name
+
+import utils
 
 configs.register_plots()
 
@@ -64,7 +68,7 @@ def csv_history(run_dir: Path) -> list[dict[str, Any]]:
 
 def state_history(run_dir: Path) -> list[dict[str, Any]]:
     """A run's history from its resume state (finished and stopped runs, any logger)."""
-    folder = utils.find_resume_state(run_dir)
+    folder = find_resume_state(run_dir)
     if folder is None:
         return []
     state = torch.load(folder / "state.pt", map_location="cpu", weights_only=True)
@@ -87,7 +91,7 @@ def run_method(run_dir: Path) -> tuple[tuple, str]:
     saved = configs.saved_free_play_config(saved)  # older runs name no intrinsic reward
     reward = saved["intrinsic_reward"]
     key = (env, model, policy, json.dumps(reward, sort_keys=True))
-    return key, configs.method_name(policy, model, reward["name"])
+    return key, method_name(policy, model, reward["name"])
 
 
 def plots(raw: DictConfig, out_dir: Path) -> None:
@@ -97,11 +101,11 @@ def plots(raw: DictConfig, out_dir: Path) -> None:
     for spec in cfg.runs:
         run_dir = Path(spec)
         if not (run_dir / "config.yaml").is_file():
-            raise utils.ConfigError(f"config error: runs: {spec} is not a free-play run "
+            raise ConfigError(f"config error: runs: {spec} is not a free-play run "
                                     "directory (no config.yaml)")
         history, source = run_history(run_dir)
         if not history:
-            raise utils.ConfigError(f"config error: runs: {spec} has no finished iteration yet")
+            raise ConfigError(f"config error: runs: {spec} has no finished iteration yet")
         key, name = run_method(run_dir)
         groups[key].append((run_dir, history, source))
         names[key] = name

@@ -15,9 +15,9 @@ from the library's registry (``--cfg job`` prints them).
 
 from __future__ import annotations
 
-# utils first: it picks the headless MuJoCo GL backend, which mujoco reads once
-# when it is imported (torchrl imports it).
-import utils
+# ceeus_torchrl first: it picks the headless MuJoCo GL backend, which mujoco reads
+# once when it is imported (torchrl imports it).
+import ceeus_torchrl  # noqa: F401
 
 # isort: split
 
@@ -26,15 +26,17 @@ import json
 from pathlib import Path
 
 import configs
-import evaluation
 import hydra
-import video
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from ceeus_torchrl import evaluation, video
+from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path
 from ceeus_torchrl.tasks import get_task
+
+import utils
 
 # The schema and one task option per registered task, generated from the library.
 configs.register_zero_shot()
@@ -54,7 +56,7 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     # (--cfg job prints the config as composed, before this resolution).
     cfg = configs.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
     if cfg.video:
-        utils.require_rendering("video=true")
+        video.require_rendering("video=true")
     device = utils.resolve_device(cfg.device)
     utils.seed_everything(cfg.seed)
 
@@ -73,7 +75,7 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
             checkpoint = str(checkpoint_path(cfg.checkpoint))
             model = worker.model(checkpoint, spec)
         except ValueError as err:
-            raise utils.ConfigError(f"checkpoint error: {err}") from None
+            raise ConfigError(f"checkpoint error: {err}") from None
         method, iteration = model.config["class"], model.checkpoint_extra.get("iteration")
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
     episodes = [evaluation.Episode(checkpoint, method, checkpoint, None, iteration, spec, e,

@@ -22,13 +22,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
 sys.path.insert(0, str(RECIPES))
-import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
-
-# isort: split
-import collection  # noqa: E402
-import configs  # noqa: E402
+import configs  # noqa: E402  (the free-play recipe's schema)
 from test_recipe_config import _load  # noqa: E402
 
+from ceeus_torchrl import builders, collection, runs  # noqa: E402
 from ceeus_torchrl.tasks import get_task  # noqa: E402
 
 CPU = torch.device("cpu")
@@ -42,15 +39,23 @@ def _cfg(*overrides: str) -> configs.FreePlayConfig:
     return _load("cee_us", *TINY, *overrides)
 
 
+def _specs(cfg: configs.FreePlayConfig, env, policy, seed: int):
+    """The workers' specs of a free-play config, as the recipe builds them."""
+    return collection.worker_specs(
+        env, policy, env=cfg.env, workers=cfg.collector.workers,
+        threads=cfg.collector.worker_threads, seed=seed, device=CPU, model=cfg.model,
+        planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
+
+
 def _parts(cfg: configs.FreePlayConfig, num_envs: int):
     """The recipe's env, model, reward, planner and policy (as ``cee_us.py`` builds them)."""
     torch.manual_seed(cfg.seed)
     env = collection.make_collection_env(cfg.env.name, device=CPU, seed=cfg.seed, num_envs=num_envs,
                                          max_episode_steps=cfg.env.episode_length,
                                          **cfg.env.env_kwargs())
-    model = utils.make_world_model(cfg.model, env)
-    reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
-    planner = utils.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed,
+    model = builders.make_world_model(cfg.model, env)
+    reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
+    planner = builders.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed,
                                  compile=False, matmul_dtype="float32")
     return env, model, reward, planner, collection.PlanningPolicy(planner, model, reward)
 
@@ -93,7 +98,7 @@ def test_batched_planner_gives_env_i_the_actions_of_a_planner_seeded_seed_plus_i
     cfg = _cfg("planner.iterations=2")
     env, model, reward, planner, _ = _parts(cfg, num_envs=2)
     td = env.reset()
-    alone = [utils.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed + i,
+    alone = [builders.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed + i,
                                 compile=False, matmul_dtype="float32") for i in range(2)]
     for _step in range(3):  # warm starts (the kept mean) included
         actions = planner(td.clone())["action"]
@@ -109,8 +114,8 @@ def k2_iteration():
     """One iteration of two episodes per env: K=2 envs, 4 episodes of 4 steps."""
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2")
     env, model, reward, planner, policy = _parts(cfg, num_envs=2)
-    collector = collection.make_collector(cfg, env=env, policy=policy, specs=None, device=CPU,
-                                          total_frames=16)
+    collector = collection.make_collector(cfg.collector, env=env, policy=policy, specs=None,
+                                          device=CPU, frames_per_batch=16, total_frames=16)
     data = next(iter(collector))
     collector.shutdown()
     return cfg, env, model, reward, data
@@ -140,7 +145,7 @@ def test_k_envs_collect_independent_full_length_episodes(k2_iteration):
 def test_k_env_data_feed_metrics_training_and_heldout_loss(k2_iteration):
     cfg, env, model, reward, data = k2_iteration
     task = get_task("playground", "free_play")
-    probe = utils.base_envs(env)[0]
+    probe = collection.base_envs(env)[0]
     batched = task.interaction_metrics(probe, data)
     assert batched == task.interaction_metrics(probe, collection.flat_transitions(data))
     stats = collection.planning_metrics(data, 1, collection.weights_fingerprint(model, reward))
@@ -148,8 +153,8 @@ def test_k_env_data_feed_metrics_training_and_heldout_loss(k2_iteration):
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(16))
     buffer.extend(collection.flat_transitions(data))
     heldout = task.heldout_episodes(1, 10, max_episode_steps=4, **cfg.env.env_kwargs())
-    trainer = utils.make_trainer(cfg.model.train, model, seed=0)
-    losses = utils.train_metrics(trainer.fit(buffer, held_out=heldout))
+    trainer = builders.make_trainer(cfg.model.train, model, seed=0)
+    losses = runs.train_metrics(trainer.fit(buffer, held_out=heldout))
     assert torch.isfinite(torch.tensor([losses["train/loss"], losses["heldout/loss"]])).all()
 
 
@@ -162,13 +167,15 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     """
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2", f"collector={collector_name}")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = collection.worker_specs(cfg, env, policy, seed=cfg.seed, device=CPU)
+    specs = _specs(cfg, env, policy, seed=cfg.seed)
     steps = cfg.env.episodes_per_iteration * cfg.env.episode_length
-    collector = collection.make_collector(cfg, env=None, policy=policy, specs=specs, device=CPU,
-                                          total_frames=iterations * steps)
+    collector = collection.make_collector(cfg.collector, env=None, policy=policy, specs=specs,
+                                          device=CPU, frames_per_batch=steps,
+                                          total_frames=iterations * steps, num_threads=1,
+                                          ray=cfg.ray)
     if collector_name == "multisync":  # its workers wait long enough for the weights
         assert isinstance(collector._weight_sync_schemes["policy"], collection.PatientWeightSync)
-    trainer = utils.make_trainer(cfg.model.train, model, seed=0)
+    trainer = builders.make_trainer(cfg.model.train, model, seed=0)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(iterations * steps))
     out = {"specs": specs, "iterations": []}
     pushed = collection.weights_fingerprint(model, reward)
@@ -291,7 +298,7 @@ def test_collector_ray_without_ray_fails_at_start_up_naming_the_install(tmp_path
 def test_worker_specs_carry_the_trainers_weights_and_one_thread():
     cfg = _cfg("collector=multisync")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = collection.worker_specs(cfg, env, policy, seed=3, device=CPU)
+    specs = _specs(cfg, env, policy, seed=3)
     assert [s.threads for s in specs] == [1, 1]
     policy = collection.worker_policy(
         dataclasses.replace(specs[1], threads=torch.get_num_threads()))

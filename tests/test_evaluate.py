@@ -16,8 +16,7 @@ import pytest
 from ceeus_torchrl.tasks import get_task
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import evaluation  # noqa: E402
+from ceeus_torchrl import envs, evaluation  # noqa: E402
 
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 # A tiny planner and short episodes: the mechanics, not the success rates.
@@ -256,10 +255,8 @@ def test_an_agent_that_does_nothing_scores_the_start_states(tmp_path: Path):
     assert [r["method"] for r in rows] == [evaluation.DO_NOTHING_METHOD] * 3
     # The same episodes with zero actions through the env directly.
     spec = evaluation.parse_task("playground", "push:6", "published")
-    import utils
-
     for row in rows:
-        env = utils.make_env("playground", "push", device=torch.device("cpu"), seed=row["seed"],
+        env = envs.make_env("playground", "push", device=torch.device("cpu"), seed=row["seed"],
                              max_episode_steps=5, **spec.env_kwargs())
         td = env.reset()
         for _ in range(5):

@@ -15,6 +15,7 @@ import torch
 from torchrl.collectors import RandomPolicy
 from torchrl.envs import InitTracker, TransformedEnv
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv, RoboDeskEnv
 from ceeus_torchrl.explorers import (
     SCRIPTED_EXPLORERS,
@@ -105,14 +106,13 @@ def test_unknown_env_names_the_envs_with_an_explorer():
 @pytest.mark.slow
 def test_scripted_free_play_stopped_mid_episode_resumes_exactly(tmp_path, monkeypatch):
     sys.path.insert(0, str(ROOT / "tests"))
-    import progress  # a recipe module: test_long_runs puts recipes/ on the path
     from test_long_runs import assert_same_run, run_in_process, sigint_on_call
 
     full = tmp_path / "full"
     assert run_in_process(full, "policy=scripted") is None
     run_dir = tmp_path / "run"
     with monkeypatch.context() as patch:
-        sigint_on_call(patch, progress.RunProgress, "step", 45)  # iteration 2, mid-episode
+        sigint_on_call(patch, runs.RunProgress, "step", 45)  # iteration 2, mid-episode
         run_in_process(run_dir, "policy=scripted")
     assert run_in_process(run_dir, "policy=scripted") is None
     assert_same_run(full, run_dir)

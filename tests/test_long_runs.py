@@ -19,6 +19,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from ceeus_torchrl import runs
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
@@ -29,7 +31,6 @@ SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     """Run ``cee_us.py`` in this process as the command line would; its exit status (None: 0)."""
     import cee_us
-    import stopping
     from hydra import compose, initialize_config_dir
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import open_dict
@@ -41,7 +42,7 @@ def run_in_process(run_dir: Path, *overrides: str) -> int | None:
         with open_dict(cfg):
             del cfg["hydra"]
         try:
-            with stopping.StopSignals() as stop:
+            with runs.StopSignals() as stop:
                 cee_us.free_play(cfg, run_dir, args, stop)
         except SystemExit as exit_:
             if not isinstance(exit_.code, int):  # an error message: the caller checks it
@@ -97,16 +98,12 @@ def sigint_on_call(monkeypatch, owner: object, name: str, call: int) -> list[int
                                    "last_round_then_training"])
 def test_a_stop_anywhere_resumes_into_the_uninterrupted_run(uninterrupted, tmp_path, monkeypatch,
                                                             where):
-    import progress
-
-    import utils
-
     # smoke: 3 rounds of one 10-step episode per iteration, 2 epochs of training.
     point = {
-        "mid_episode": (progress.RunProgress, "step", 45),  # iteration 2, round 2, step 5
+        "mid_episode": (runs.RunProgress, "step", 45),  # iteration 2, round 2, step 5
         "mid_training": (torch.optim.Adam, "step", 3),  # iteration 2's training
-        "while_checkpointing": (utils, "save_checkpoint", 1),  # after iteration 1
-        "last_round_then_training": (progress.RunProgress, "training", 2),
+        "while_checkpointing": (runs, "save_checkpoint", 1),  # after iteration 1
+        "last_round_then_training": (runs.RunProgress, "training", 2),
     }[where]
     run_dir = tmp_path / "run"
     with monkeypatch.context() as patch:
@@ -159,8 +156,8 @@ def test_ctrl_c_on_the_command_line_saves_and_says_how_to_resume(tmp_path):
 
 
 def test_a_second_signal_exits_at_once():
-    code = ("import os, signal, sys, time; sys.path.insert(0, 'recipes'); import stopping\n"
-            "with stopping.StopSignals():\n"
+    code = ("import os, signal, time\nfrom ceeus_torchrl.runs import StopSignals\n"
+            "with StopSignals():\n"
             "    os.kill(os.getpid(), signal.SIGTERM)\n"
             "    print('asked', flush=True)\n"
             "    os.kill(os.getpid(), signal.SIGINT)\n"

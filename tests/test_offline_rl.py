@@ -16,6 +16,7 @@ from test_recipes import run_recipe
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
 from ceeus_torchrl.offline import (
     CQLSettings,
@@ -256,14 +257,13 @@ def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     sys.path.insert(0, str(ROOT / "recipes"))
     import configs
     import offline_rl
-    import stopping
     from test_recipe_config import (
         _compose,  # other recipes' groups out of the ConfigStore
     )
 
     cfg = _compose("offline_rl", *overrides, f"output_dir={run_dir}")
     try:
-        with stopping.StopSignals() as stop:
+        with runs.StopSignals() as stop:
             offline_rl.offline_rl(configs.load(cfg), run_dir, stop)
     except SystemExit as exit_:
         if not isinstance(exit_.code, int):

@@ -1,4 +1,5 @@
-"""The free-play recipe's ETA and the recipes' docstring examples (``recipes/`` is not a package)."""
+"""The free-play run's ETA, and the docstring examples of the recipes' own helpers
+(``recipes/`` is not a package, so ``--doctest-modules`` does not reach them)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-import progress  # noqa: E402
+from ceeus_torchrl import runs
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
-@pytest.mark.parametrize("name", ["progress", "stopping", "utils", "collection", "video", "configs",
-                                  "evaluation"])
+@pytest.mark.parametrize("name", ["utils", "configs"])
 def test_recipe_docstring_examples(name):
+    sys.path.insert(0, str(RECIPES))
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
 
@@ -24,7 +26,7 @@ def test_recipe_docstring_examples(name):
 def test_eta_counts_the_training_that_grows_with_the_data():
     """25 epochs over all data so far: the last iterations train far longer than the first."""
     iterations, steps = 100, 2000
-    eta = progress.EtaModel(steps, iterations, steps_per_fit=lambda n: 25 * math.ceil(n / 125))
+    eta = runs.EtaModel(steps, iterations, steps_per_fit=lambda n: 25 * math.ceil(n / 125))
     eta.add_collection(steps, 1000.0)  # 0.5 s per env step
     eta.add_training(25 * 16, 40.0)  # iteration 1: 400 gradient steps, 0.1 s each
     left = eta.remaining(steps, trained=1)
@@ -36,7 +38,7 @@ def test_eta_counts_the_training_that_grows_with_the_data():
 
 
 def test_eta_uses_recent_rates_so_the_compile_time_fades():
-    eta = progress.EtaModel(100, 10, steps_per_fit=lambda n: n, window=2)
+    eta = runs.EtaModel(100, 10, steps_per_fit=lambda n: n, window=2)
     eta.add_collection(100, 40.0)  # the first round compiles the planner
     for _ in range(2):
         eta.add_collection(100, 10.0)
@@ -47,9 +49,9 @@ def test_eta_uses_recent_rates_so_the_compile_time_fades():
 
 
 def test_eta_before_training_is_timed_is_a_lower_bound():
-    eta = progress.EtaModel(100, 2, steps_per_fit=lambda n: n)
+    eta = runs.EtaModel(100, 2, steps_per_fit=lambda n: n)
     assert eta.remaining(0, trained=0) is None and eta.collection_remaining(0) is None
     eta.add_collection(50, 5.0)
     assert eta.remaining(50, trained=0) is None
     assert eta.collection_remaining(50) == pytest.approx(15.0)
-    assert progress.format_seconds(eta.collection_remaining(50)) == "0:00:15"
+    assert runs.format_seconds(eta.collection_remaining(50)) == "0:00:15"

@@ -15,10 +15,14 @@ from ceeus_torchrl.tasks import get_task, task_names
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
-import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
+import utils  # noqa: E402
 
 # isort: split
 import configs  # noqa: E402
+
+from ceeus_torchrl import builders, runs  # noqa: E402
+from ceeus_torchrl.errors import ConfigError  # noqa: E402
+from ceeus_torchrl.sections import PlaygroundSection  # noqa: E402
 
 ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
@@ -130,7 +134,7 @@ def test_train_compile_reaches_the_trainer(value):
     from ceeus_torchrl.models import GNNEnsemble
 
     cfg = _load("cee_us", "env=playground", f"model.train.compile={value}")
-    trainer = utils.make_trainer(cfg.model.train, GNNEnsemble.preset("playground", hidden=8),
+    trainer = builders.make_trainer(cfg.model.train, GNNEnsemble.preset("playground", hidden=8),
                                  seed=0)
     assert trainer.compiled is value
     assert trainer.optimizer.param_groups[0]["fused"] is (True if value else None)
@@ -387,15 +391,15 @@ def test_resumed_config_keeps_the_runs_settings():
     for key in flat_saved:
         if not utils._resumable(key):
             assert flat_resumed[key] == flat_saved[key], key
-    assert isinstance(cfg.env, configs.PlaygroundSection)
+    assert isinstance(cfg.env, PlaygroundSection)
     # Threads and the compiled training step may change on resume; the rest of model may not.
     overrides = ["model.train.num_threads=2", "model.train.compile=false"]
     cfg = utils.resumed_config(_compose("cee_us", *overrides), saved, overrides)
     assert (cfg.model.train.num_threads, cfg.model.train.compile) == (2, False)
     assert cfg.model.train.epochs == saved["model"]["train"]["epochs"]
-    with pytest.raises(utils.ConfigError, match="model.train.lr"):
+    with pytest.raises(ConfigError, match="model.train.lr"):
         utils.resumed_config(_compose("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
-    with pytest.raises(utils.ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
+    with pytest.raises(ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
         utils.resumed_config(_compose("cee_us", "seed=3", "planner.num_samples=8"), saved,
                              ["seed=3", "planner.num_samples=8"])
 
@@ -434,7 +438,7 @@ def test_resume_accepts_group_options_that_compose_to_the_runs_settings():
 )
 def test_resume_refuses_group_options_that_change_the_run(command_line, named):
     saved = _new_run("env=playground", "budget=smoke")
-    with pytest.raises(utils.ConfigError, match=rf"(?s)different settings.*\n  {named}: the run has"):
+    with pytest.raises(ConfigError, match=rf"(?s)different settings.*\n  {named}: the run has"):
         _resume(saved, *command_line, "output_dir=x")
 
 
@@ -442,30 +446,30 @@ def test_resume_refuses_group_options_that_change_the_run(command_line, named):
 def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
     """The saved logger state goes on in the run's current directory; another kind starts anew."""
     cfg = _new_run("env=playground", "budget=smoke")
-    first = utils.make_logger(cfg, tmp_path / "old")
+    first = runs.make_logger(cfg.logger, tmp_path / "old")
     first.log_scalar("train/loss", 1.0, step=0)
-    saved = utils.logger_state(first, cfg.logger)
+    saved = runs.logger_state(first, cfg.logger)
     assert saved["kind"] == "csv"
     moved = tmp_path / "moved"
-    again = utils.make_logger(cfg, moved, saved)
+    again = runs.make_logger(cfg.logger, moved, saved)
     again.log_scalar("train/loss", 0.5, step=1)
     assert (moved / "logs" / "scalars" / "train" / "loss.csv").is_file()
     first.flush()
     assert "0.5" not in (tmp_path / "old" / "logs" / "scalars" / "train" / "loss.csv").read_text()
     # A W&B state given to a CSV run (the logger changed on resume) is not applied to it.
     other = {**saved, "kind": "wandb", "exp_name": "somewhere_else"}
-    fresh = utils.make_logger(cfg, tmp_path / "third", other)
+    fresh = runs.make_logger(cfg.logger, tmp_path / "third", other)
     fresh.log_scalar("train/loss", 2.0, step=0)
     assert (tmp_path / "third" / "logs" / "scalars" / "train" / "loss.csv").is_file()
     # States saved before they named their kind resume too (a CSV state is not given to W&B).
     untagged = {k: v for k, v in saved.items() if k != "kind"}
-    assert utils.make_logger(cfg, tmp_path / "fourth", untagged).log_dir == str(tmp_path / "fourth")
-    assert utils.saved_logger_kind(untagged) == "csv"
+    assert runs.make_logger(cfg.logger, tmp_path / "fourth", untagged).log_dir == str(tmp_path / "fourth")
+    assert runs.saved_logger_kind(untagged) == "csv"
     # TensorBoard resumes in run_dir/logs (its saved log_dir already ends in logs/).
     pytest.importorskip("tensorboard")
     tb_cfg = dataclasses.replace(cfg, logger="tensorboard")
-    board = utils.make_logger(tb_cfg, tmp_path / "tb")
-    resumed = utils.make_logger(tb_cfg, tmp_path / "tb", utils.logger_state(board, "tensorboard"))
+    board = runs.make_logger(tb_cfg.logger, tmp_path / "tb")
+    resumed = runs.make_logger(tb_cfg.logger, tmp_path / "tb", runs.logger_state(board, "tensorboard"))
     assert Path(resumed.log_dir) == Path(board.log_dir) == tmp_path / "tb" / "logs"
 
 

@@ -263,17 +263,14 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
     assert [h["buffer_size"] for h in state["history"]] == [steps, 2 * steps, 3 * steps]
     assert all(h["collector/stale_weight_steps"] == 0 for h in state["history"])
     # The weights each iteration planned with are the trainer's after the previous one.
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import collection  # noqa: PLC0415
-
+    from ceeus_torchrl import builders, collection  # noqa: PLC0415
     from ceeus_torchrl.models import load_world_model  # noqa: PLC0415
-
-    import utils  # noqa: PLC0415
+    from ceeus_torchrl.sections import DisagreementSection  # noqa: PLC0415
 
     for i in (1, 2):
         model = load_world_model(run / "checkpoints" / f"model_iter_{i:04d}.pt")
-        reward = utils.make_intrinsic_reward(
-            utils.configs.DisagreementSection(space="normalized"), model, env=None)
+        reward = builders.make_intrinsic_reward(
+            DisagreementSection(space="normalized"), model, env=None)
         assert state["history"][i]["weights_fingerprint"] == collection.weights_fingerprint(
             model, reward), i
     assert len({h["weights_fingerprint"] for h in state["history"]}) == 3

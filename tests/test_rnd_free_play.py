@@ -16,13 +16,13 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-import utils  # noqa: E402  (first, as in the recipes: it picks the MuJoCo GL backend)
 
 # isort: split
-import collection  # noqa: E402
+from test_collection import _specs  # noqa: E402
 from test_long_runs import assert_same_run, final_state, run_in_process, sigint_on_call  # noqa: E402
 from test_recipe_config import _load  # noqa: E402
 
+from ceeus_torchrl import builders, collection, envs  # noqa: E402
 from ceeus_torchrl.rewards import RNDReward, RNDTrainer  # noqa: E402
 
 CPU = torch.device("cpu")
@@ -47,15 +47,15 @@ def test_rnd_option_plans_with_one_model_and_the_library_defaults():
                 "intrinsic_reward.rep_dim=8", "intrinsic_reward.lr=0.01",
                 "intrinsic_reward.epochs=3", "intrinsic_reward.batch_size=7",
                 "intrinsic_reward.obs_clip=2.0")
-    env = utils.make_env("playground", "free_play", device=CPU, seed=0, max_episode_steps=5)
-    model = utils.make_world_model(cfg.model, env)
-    reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
-    trainer = utils.make_rnd_trainer(cfg.intrinsic_reward, reward, seed=0)
+    env = envs.make_env("playground", "free_play", device=CPU, seed=0, max_episode_steps=5)
+    model = builders.make_world_model(cfg.model, env)
+    reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
+    trainer = builders.make_rnd_trainer(cfg.intrinsic_reward, reward, seed=0)
     assert reward.predictor[0].out_features == 32 and reward.predictor[-1].out_features == 8
     assert reward.obs_clip == 2.0
     assert trainer.optimizer.param_groups[0]["lr"] == 0.01
     assert (trainer.epochs, trainer.batch_size) == (3, 7)
-    assert utils.make_rnd_trainer(
+    assert builders.make_rnd_trainer(
         _load("cee_us", "env=playground").intrinsic_reward, reward, seed=0) is None
 
 
@@ -72,14 +72,14 @@ def test_workers_plan_with_the_trainers_rnd_weights():
     """A worker's policy carries the RND networks and statistics of the trainer's."""
     cfg = _load("cee_us", "env=playground", "budget=smoke", "intrinsic_reward=rnd",
                 "collector=multisync", "model.hidden=16")
-    env = utils.make_env("playground", "free_play", device=CPU, seed=0, max_episode_steps=10)
-    model = utils.make_world_model(cfg.model, env)
-    reward = utils.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
+    env = envs.make_env("playground", "free_play", device=CPU, seed=0, max_episode_steps=10)
+    model = builders.make_world_model(cfg.model, env)
+    reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
     reward.obs_rms.update(torch.randn(50, reward.obs_rms.mean.shape[-1]))  # not the initial stats
-    planner = utils.make_planner(cfg.planner.icem(), env, model, reward, seed=0, compile=False,
+    planner = builders.make_planner(cfg.planner.icem(), env, model, reward, seed=0, compile=False,
                                  matmul_dtype="float32")
     policy = collection.PlanningPolicy(planner, model, reward)
-    specs = collection.worker_specs(cfg, env, policy, seed=0, device=CPU)
+    specs = _specs(cfg, env, policy, seed=0)
     worker = collection.worker_policy(
         dataclasses.replace(specs[0], threads=torch.get_num_threads()))
     assert isinstance(worker.reward, RNDReward)

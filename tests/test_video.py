@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import mujoco
@@ -18,8 +17,7 @@ from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
 from ceeus_torchrl.envs._mujoco_base import CameraPose
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import video  # noqa: E402
+from ceeus_torchrl import video  # noqa: E402
 
 needs_gl = pytest.mark.skipif(
     os.environ.get("MUJOCO_GL") in (None, "disable"),  # conftest sets it where libEGL exists

@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 from ceeus_torchrl.envs.construction import ConstructionEnv
+from ceeus_torchrl.envs.factory import (
+    ENV_CLASSES,
+    env_dims,
+    make_env,
+    object_kwargs,
+    object_range,
+)
 from ceeus_torchrl.envs.ground_truth import GroundTruthModelEnv, SimulatorTransition
 from ceeus_torchrl.envs.model_based import (
     REWARD_PER_MEMBER,
@@ -10,11 +17,6 @@ from ceeus_torchrl.envs.model_based import (
 )
 from ceeus_torchrl.envs.playground import PlaygroundEnv
 from ceeus_torchrl.envs.robodesk import RoboDeskEnv
-
-ENV_CLASSES: dict[str, type] = {
-    "playground": PlaygroundEnv, "construction": ConstructionEnv, "robodesk": RoboDeskEnv,
-}
-"""The real env class of each env name of the task registry."""
 
 __all__: list[str] = [
     "ENV_CLASSES",
@@ -25,4 +27,8 @@ __all__: list[str] = [
     "PlaygroundEnv",
     "RoboDeskEnv",
     "SimulatorTransition",
+    "env_dims",
+    "make_env",
+    "object_kwargs",
+    "object_range",
 ]

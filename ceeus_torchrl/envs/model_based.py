@@ -56,7 +56,7 @@ class ObjectCentricModelEnv(ModelBasedEnvBase):
 
     Args:
         world_model: ``WorldModelWrapper(transition_model, reward_model)``; the
-            transition writes the next state over the state keys (README, "Conventions").
+            transition writes the next state over the state keys (docs/library.md, "Conventions").
         state_spec: observation spec of the state keys WITHOUT the ensemble dim
             (the real env's, un-batched).
         action_spec: the action spec (un-batched).

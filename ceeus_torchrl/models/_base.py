@@ -28,7 +28,7 @@ _Model = TypeVar("_Model", bound="EnsembleWorldModel")
 
 
 def transition_in_keys(static_dim: int) -> list:
-    """The ``in_keys`` of a transition model (README, "Conventions") (static only when present).
+    """The ``in_keys`` of a transition model (docs/library.md, "Conventions") (static only when present).
 
     Args:
         static_dim: static object feature size (0 for none).

@@ -34,7 +34,7 @@ ENV_DIMS: dict[str, dict[str, int]] = {
         "action_dim": desk.ACTION_DIM,
     },
 }
-"""State/action sizes of the environments (the README's "Conventions" keys table)."""
+"""State/action sizes of the environments (the "Conventions" keys table of docs/library.md)."""
 
 MODEL_KINDS = ("gnn", "mlp")
 """The model kinds with presets: the GNN ensemble and the unstructured MLP baseline."""

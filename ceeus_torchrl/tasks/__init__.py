@@ -9,7 +9,7 @@ PLAYGROUND: ``free_play``, ``push`` and the offline-RL goal tasks
 module, metrics and recipes all read from here. Every module of this package
 is imported here, so a task file dropped into it is registered (and offered
 by the recipes); a task defined elsewhere is registered when its module is
-imported. See the README, "Add your own task".
+imported. See docs/library.md, "Add your own task".
 
 Examples:
     >>> from ceeus_torchrl.tasks import get_task, task_names

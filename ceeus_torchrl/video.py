@@ -1,4 +1,4 @@
-"""Videos of a policy acting in a real env, for the recipes' ``video=true``.
+"""Videos of a policy acting in a real env (the recipes' ``video=true``).
 
 :func:`record_video` plays a policy (the free-play planner) in one env and
 writes what the env's :meth:`render` shows, frame for frame, as a video file;
@@ -11,8 +11,9 @@ GIF written with Pillow (which matplotlib already depends on). The PyPI wheels
 of ``torchcodec`` are CUDA builds that need a CUDA build of torch and FFmpeg's
 shared libraries, so with a CPU torch the GIF is what gets written.
 
-Rendering needs a GL backend: ``MUJOCO_GL=egl`` (what ``utils`` picks where
-libEGL exists) or ``osmesa``; ``utils.require_rendering`` checks it up front.
+Rendering needs a GL backend: ``MUJOCO_GL=egl`` (what importing
+:mod:`ceeus_torchrl` picks where libEGL exists) or ``osmesa``;
+:func:`require_rendering` checks it up front.
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from ceeus_torchrl.errors import ConfigError
+
 if TYPE_CHECKING:
     from torchrl.envs import EnvBase
     from torchrl.record.loggers import Logger
 
-__all__ = ["VIDEO_FORMATS", "mp4_available", "record_video", "save_gif", "save_video"]
+__all__ = ["VIDEO_FORMATS", "mp4_available", "record_video", "require_rendering", "save_gif",
+           "save_video"]
 
 VIDEO_FORMATS = ("mp4", "gif")
 """The file formats :func:`save_video` writes."""
@@ -43,6 +47,15 @@ DEFAULT_FPS = 25
 
 
 @functools.cache
+def require_rendering(what: str) -> None:
+    """Fail at start-up, not at the end of a run, when no GL backend is available."""
+    if os.environ.get("MUJOCO_GL") == "disable":
+        raise ConfigError(
+            f"{what} needs MuJoCo rendering, but no GL backend is available: install "
+            "Mesa's EGL (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri) or set MUJOCO_GL=osmesa"
+        )
+
+
 def mp4_available() -> bool:
     """Whether TorchRL can write MP4 here (``torchcodec`` imports, with its libraries).
 

@@ -1,4 +1,5 @@
-"""Zero-shot evaluation shared by ``zero_shot.py`` and ``evaluate.py``.
+"""Zero-shot episodes: what to play, the player, and the per-episode results (the recipes
+``zero_shot.py`` and ``evaluate.py`` run them).
 
 One *episode* of a zero-shot evaluation is fixed by the checkpoint, the task,
 the object count and the episode's seed: episode ``e`` of an evaluation with
@@ -17,20 +18,37 @@ import hashlib
 import json
 import math
 import os
-from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import configs
 import torch
-from configs import TaskSpec, method_name
 from torchrl.envs.utils import step_mdp
 
+from ceeus_torchrl.builders import make_planner
+from ceeus_torchrl.envs.factory import make_env, object_kwargs, object_range
 from ceeus_torchrl.metrics import episode_score, score_is_final
 from ceeus_torchrl.planners import ICEMConfig
+from ceeus_torchrl.runs.methods import method_name
 from ceeus_torchrl.tasks import get_task
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A zero-shot task to play: its env, name, object count, reward and success forms."""
+
+    env: str
+    task: str
+    num_objects: int
+    reward_form: str
+    success_form: str
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env constructor's object, reward and success arguments."""
+        return {**object_kwargs(self.env, self.task, self.num_objects),
+                "reward_form": self.reward_form, "success_form": self.success_form}
+
 
 GROUND_TRUTH = "ground_truth"
 """The run entry (and zero_shot.py's ``model=``) that plans with the simulator as the model."""
@@ -137,11 +155,10 @@ class EpisodeWorker:
         from ceeus_torchrl.planners import ICEMPlanner
         from ceeus_torchrl.rewards import TaskReward
 
-        import utils
 
         key = (GROUND_TRUTH, spec, steps)
         if key not in self._players:
-            env = utils.make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
+            env = make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
                                  max_episode_steps=steps, observe_sim_state=True,
                                  **spec.env_kwargs())
             reward = TaskReward.from_env(env, member_mean=False)
@@ -153,11 +170,10 @@ class EpisodeWorker:
 
     def _idle_player(self, spec: TaskSpec, steps: int):
         """The env and the do-nothing policy."""
-        import utils
 
         key = (DO_NOTHING, spec, steps)
         if key not in self._players:
-            env = utils.make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
+            env = make_env(spec.env, spec.task, device=torch.device("cpu"), seed=0,
                                  max_episode_steps=steps, **spec.env_kwargs())
             self._players[key] = (None, env, _ZeroActions(env.action_spec), DO_NOTHING)
         return key
@@ -166,17 +182,16 @@ class EpisodeWorker:
         from ceeus_torchrl.models import build_world_model
         from ceeus_torchrl.rewards import TaskReward
 
-        import utils
 
         key = (json.dumps(model.config, sort_keys=True), spec, steps)
         if key not in self._players:
             net = build_world_model(model.config).to(self.device).eval()
-            env = utils.make_env(spec.env, spec.task, device=self.device, seed=0,
+            env = make_env(spec.env, spec.task, device=self.device, seed=0,
                                  max_episode_steps=steps, **spec.env_kwargs())
             # Per-member rewards: the planner reduces each member's trajectory over time
             # before averaging over members (docs/method.md).
             reward = TaskReward.from_env(env, member_mean=False).to(self.device)
-            planner = utils.make_planner(task_planner(spec, self.planner), env, net, reward,
+            planner = make_planner(task_planner(spec, self.planner), env, net, reward,
                                          seed=0, compile=self.compile,
                                          matmul_dtype=self.matmul_dtype)
             self._players[key] = (net, env, planner, None)
@@ -295,7 +310,7 @@ def parse_task(env: str, text: str, forms: str) -> TaskSpec:
     if count and not count.isdigit():
         raise ValueError(f"tasks entry {text!r}: the object count after ':' must be a number")
     n = int(count) if count else task.num_objects
-    low, high = configs.object_range(env)
+    low, high = object_range(env)
     if not low <= n <= high:
         expected = f"in {low}..{high}" if low < high else f"{low} in {env}"
         raise ValueError(f"tasks entry {text!r}: the object count must be {expected}")
@@ -358,193 +373,3 @@ def append_result(path: Path, row: Mapping[str, Any]) -> None:
         f.write(("\n" if torn else "") + json.dumps(row) + "\n")
         f.flush()
         os.fsync(f.fileno())
-
-
-def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Success per method, free-play iteration and task: mean ± s.e. across seeds.
-
-    Episodes are pooled within a run (seed); the standard error is over the
-    runs' means when a method has two runs or more, else over the single
-    run's episodes (``stderr_over`` says which).
-    """
-    per_run: dict[tuple, list[float]] = defaultdict(list)
-    for r in rows:
-        per_run[(r["method"], r["iteration"], r["task"], r["num_objects"], r["run"])].append(r["score"])
-    grouped: dict[tuple, dict[str, list[float]]] = defaultdict(dict)
-    for (method, iteration, task, n, run), scores in per_run.items():
-        grouped[(method, iteration, task, n)][run] = scores
-    entries = []
-    for (method, iteration, task, n), runs in sorted(grouped.items(), key=lambda kv: str(kv[0])):
-        means = [sum(s) / len(s) for s in runs.values()]
-        if len(runs) > 1:
-            mean, err = mean_stderr(means)
-            over = "seeds"
-        else:
-            mean, err = mean_stderr(next(iter(runs.values())))
-            over = "episodes"
-        entries.append({
-            "method": method, "iteration": iteration, "task": task, "num_objects": n,
-            "success_mean": mean, "success_stderr": err, "stderr_over": over,
-            "seeds": len(runs), "episodes": sum(len(s) for s in runs.values()),
-            "per_seed": {run: sum(s) / len(s) for run, s in runs.items()},
-        })
-    return {"entries": entries}
-
-
-def final_entries(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Each method's entry at its last evaluated free-play iteration, per task."""
-    last: dict[tuple, dict[str, Any]] = {}
-    for e in summary["entries"]:
-        k = (e["method"], e["task"], e["num_objects"])
-        if k not in last or (e["iteration"] or 0) > (last[k]["iteration"] or 0):
-            last[k] = e
-    return list(last.values())
-
-
-def markdown_table(summary: Mapping[str, Any]) -> str:
-    """A Table S5/S6 layout: a row per task and object count, a column per method."""
-    final = final_entries(summary)
-    methods = sorted({e["method"] for e in final})
-    rows = sorted({(e["task"], e["num_objects"]) for e in final})
-    cell = {(e["method"], e["task"], e["num_objects"]): e for e in final}
-    lines = ["| task | objects | " + " | ".join(methods) + " |",
-             "|---|---|" + "---|" * len(methods)]
-    for task, n in rows:
-        cells = []
-        for m in methods:
-            e = cell.get((m, task, n))
-            if e is None:
-                cells.append("–")
-                continue
-            mark = "" if e["stderr_over"] == "seeds" else "†"
-            at = "" if e["iteration"] is None else f", it. {e['iteration']}"
-            cells.append(f"{e['success_mean']:.3f} ± {e['success_stderr']:.3f}{mark} "
-                         f"({e['seeds']} × {e['episodes'] // e['seeds']} ep.{at})")
-        lines.append(f"| {task} | {n} | " + " | ".join(cells) + " |")
-    lines += ["", "Success rate, mean ± standard error across seeds (free-play runs), episodes "
-              "pooled within a seed; (seeds × episodes per seed, free-play iteration of the "
-              "checkpoint). † one seed: the standard error is over its episodes."]
-    return "\n".join(lines) + "\n"
-
-
-def _line_style(k: int) -> dict[str, Any]:
-    """The k-th method's line: its own dash and marker, so identical curves stay visible."""
-    dashes, markers = ("-", "--", ":", "-."), ("o", "s", "^", "D")
-    return {"linestyle": dashes[k % 4], "marker": markers[k % 4], "markersize": 8 - 1.5 * (k % 4),
-            "markerfacecolor": "none" if k % 2 else None}
-
-
-def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
-    """Success against free-play iteration, a panel per task, a line per method (Fig. S10)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    entries = [e for e in summary["entries"] if e["iteration"] is not None]
-    panels = sorted({(e["task"], e["num_objects"]) for e in entries})
-    if not panels:
-        return
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.6), squeeze=False)
-    for ax, (task, n) in zip(axes[0], panels, strict=True):
-        for k, method in enumerate(sorted({e["method"] for e in entries})):
-            pts = sorted((e["iteration"], e["success_mean"], e["success_stderr"]) for e in entries
-                         if e["method"] == method and e["task"] == task and e["num_objects"] == n)
-            if not pts:
-                continue
-            x, y, err = zip(*pts, strict=True)
-            ax.plot(x, y, label=method, **_line_style(k))
-            ax.fill_between(x, [a - b for a, b in zip(y, err, strict=True)],
-                            [a + b for a, b in zip(y, err, strict=True)], alpha=0.2)
-        ax.set(title=f"{task}, {n} objects", xlabel="free-play iteration",
-               ylabel="success rate", ylim=(-0.02, 1.02))
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-# ------------------------------------------------------------------ free-play metrics
-def interaction_history(run_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
-    """A free-play run's interaction metrics per iteration (1 = the first), from its CSV logs."""
-    folder = Path(run_dir) / "logs" / "scalars" / "interaction"
-    history = {}
-    for csv in sorted(folder.glob("*.csv")):
-        rows = [line.split(",") for line in csv.read_text().splitlines() if line.strip()]
-        # The logs count iterations from 0; here 1 is the first, as the checkpoints count.
-        history[csv.stem] = [(int(i) + 1, float(v)) for i, v, *_ in rows]
-    return history
-
-
-# Reading order of the interaction metrics, fewest objects first; the more specific
-# names are matched first ("more_than_two_objects" also contains "two_objects").
-_METRIC_RANKS = (("more_than_two", 2), ("two_or_more", 2), ("one_object", 0), ("two_objects", 1),
-                 ("air", 3), ("flip", 4), ("wall", 5))
-
-
-def _metric_order(metrics) -> list[str]:
-    """Known interaction metrics in reading order, others after them."""
-    rank = {m: next((r for key, r in _METRIC_RANKS if key in m), len(_METRIC_RANKS))
-            for m in metrics}
-    return sorted(metrics, key=lambda m: (rank[m], m))
-
-
-def interaction_summary(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per method and metric: the seeds' mean per iteration and the mean over all iterations."""
-    by_method: dict[str, list[dict[str, list[tuple[int, float]]]]] = defaultdict(list)
-    for run in runs:
-        history = interaction_history(run["run"]) if Path(run["run"]).is_dir() else {}
-        if history:
-            by_method[run["method"]].append(history)
-    out: dict[str, dict[str, Any]] = {}
-    for method, histories in by_method.items():
-        out[method] = {}
-        for metric in sorted(set().union(*histories)):
-            per_iteration: dict[int, list[float]] = defaultdict(list)
-            for h in histories:
-                for i, v in h.get(metric, []):
-                    per_iteration[i].append(v)
-            curve = [(i, sum(v) / len(v)) for i, v in sorted(per_iteration.items())]
-            out[method][metric] = {"curve": curve, "seeds": len(histories),
-                                   "mean": sum(v for _, v in curve) / len(curve)}
-    return out
-
-
-def interaction_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
-    """A row per method: each interaction metric's mean over the free-play iterations."""
-    metrics = _metric_order({m for per in summary.values() for m in per})
-    lines = ["| method | seeds | iterations | " + " | ".join(metrics) + " |",
-             "|---|---|---|" + "---|" * len(metrics)]
-    for method, per in sorted(summary.items()):
-        any_metric = next(iter(per.values()))
-        lines.append(f"| {method} | {any_metric['seeds']} | {len(any_metric['curve'])} | "
-                     + " | ".join(f"{per[m]['mean']:.3f}" if m in per else "–" for m in metrics)
-                     + " |")
-    lines += ["", "Fraction of free-play steps, mean over iterations and seeds."]
-    return "\n".join(lines) + "\n"
-
-
-def plot_interaction(summary: Mapping[str, Mapping[str, Any]], path: Path) -> None:
-    """Interaction metrics against free-play iteration, a panel per metric, a line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    metrics = _metric_order({m for per in summary.values() for m in per})
-    if not metrics:
-        return
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
-    for ax, metric in zip(axes[0], metrics, strict=True):
-        for k, (method, per) in enumerate(sorted(summary.items())):
-            if metric in per:
-                x, y = zip(*per[metric]["curve"], strict=True)
-                ax.plot(x, y, label=method, **_line_style(k))
-        ax.set(title=metric.removeprefix("rel_").replace("_", " "), xlabel="free-play iteration",
-               ylabel="fraction of steps")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -1,0 +1,61 @@
+"""A long run's life: its state on disk and exact resume, safe stops, progress and ETA.
+
+:mod:`~ceeus_torchrl.runs.state` writes and reads a free-play run's
+checkpoints and resume bundle; :mod:`~ceeus_torchrl.runs.stopping` turns
+Ctrl-C into a stop at the next safe point; :mod:`~ceeus_torchrl.runs.progress`
+shows the bar, the ETA and one line per iteration.
+"""
+
+from __future__ import annotations
+
+from ceeus_torchrl.runs.methods import method_name
+from ceeus_torchrl.runs.metrics import rnd_metrics, train_metrics
+from ceeus_torchrl.runs.progress import (
+    EtaModel,
+    RunProgress,
+    format_seconds,
+    iteration_line,
+)
+from ceeus_torchrl.runs.state import (
+    RESUME_DIR,
+    RESUME_FORMAT,
+    Resumed,
+    find_resume_state,
+    free_play_data,
+    load_resume_state,
+    logger_state,
+    make_logger,
+    read_resume_state,
+    restore_rng_state,
+    rng_snapshot,
+    save_checkpoint,
+    saved_logger_kind,
+    truncate_csv_logs,
+)
+from ceeus_torchrl.runs.stopping import StopRequested, StopSignals
+
+__all__ = [
+    "RESUME_DIR",
+    "RESUME_FORMAT",
+    "EtaModel",
+    "Resumed",
+    "RunProgress",
+    "StopRequested",
+    "StopSignals",
+    "find_resume_state",
+    "format_seconds",
+    "free_play_data",
+    "iteration_line",
+    "load_resume_state",
+    "logger_state",
+    "make_logger",
+    "method_name",
+    "read_resume_state",
+    "restore_rng_state",
+    "rnd_metrics",
+    "rng_snapshot",
+    "save_checkpoint",
+    "saved_logger_kind",
+    "train_metrics",
+    "truncate_csv_logs",
+]
