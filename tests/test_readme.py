@@ -1,4 +1,5 @@
-"""The README's API example runs as written, and its recipe command lines are valid configs."""
+"""The README's quick start runs as written, the library examples of docs/library.md run,
+and every recipe command line of the README and docs/recipes.md is a valid config."""
 
 from __future__ import annotations
 
@@ -14,31 +15,34 @@ from test_recipe_config import _load
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+LIBRARY = ROOT / "docs" / "library.md"
+MANUAL = ROOT / "docs" / "recipes.md"
 QUICK = re.findall(r"^(python recipes/\w+\.py [^#\n]*?)\s+# quick$", README.read_text(), flags=re.M)
 COMMANDS = [
     (match[1], " ".join(match[2].split()))
+    for doc in (README, MANUAL)
     for match in re.finditer(r"python recipes/(cee_us|zero_shot|evaluate|heatmaps|analyse|plots|offline_rl)\.py([^`#\n]*)",
-                             README.read_text().replace("\\\n", " "))  # joins continued lines
+                             doc.read_text().replace("\\\n", " "))  # joins continued lines
 ]
 
 
-def test_readme_api_example_runs(capsys):
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
-    assert blocks, "the README has no python example"
-    exec(compile(blocks[0], str(README), "exec"), {})
+def test_library_planning_example_runs(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", LIBRARY.read_text(), flags=re.S)
+    assert blocks, "docs/library.md has no python example"
+    exec(compile(blocks[0], str(LIBRARY), "exec"), {})
     assert "torch.Size([5, 4, 6])" in capsys.readouterr().out
 
 
-def test_readme_add_your_own_task_example_runs(capsys):
+def test_library_add_your_own_task_example_runs(capsys):
     """The "Add your own task" example registers a task that an env and TaskReward use."""
     from ceeus_torchrl.tasks import get_task, unregister_task
 
-    text = README.read_text()
+    text = LIBRARY.read_text()
     section = text[text.index("## Add your own task"):]
     block = re.search(r"```python\n(.*?)```", section, flags=re.S)[1]
     namespace: dict = {}
     try:
-        exec(compile(block, str(README), "exec"), namespace)
+        exec(compile(block, str(LIBRARY), "exec"), namespace)
         assert "torch.Size([3, 1]) 300" in capsys.readouterr().out
         task = get_task("playground", "spread")
         assert task.planner_config().planning_horizon == 40
@@ -47,13 +51,13 @@ def test_readme_add_your_own_task_example_runs(capsys):
         unregister_task("playground", "spread")
 
 
-def test_readme_world_model_loop_trains_from_a_replay_buffer(capsys):
+def test_library_world_model_loop_trains_from_a_replay_buffer(capsys):
     """The "Training the world model from your own TorchRL loop" example runs and trains."""
-    text = README.read_text()
+    text = LIBRARY.read_text()
     section = text[text.index("## Training the world model from your own TorchRL loop"):]
     block = re.search(r"```python\n(.*?)```", section, flags=re.S)[1]
     namespace: dict = {}
-    exec(compile(block, str(README), "exec"), namespace)
+    exec(compile(block, str(LIBRARY), "exec"), namespace)
     member_loss = namespace["out"]["member_loss"]
     assert member_loss.shape == (5,) and bool(member_loss.isfinite().all())
     assert "tensor(" in capsys.readouterr().out
@@ -67,7 +71,7 @@ def test_readme_recipe_command_lines_are_valid(recipe, args):
     _load(recipe, *overrides)
 
 
-def test_readme_lists_the_recipe_commands():
+def test_the_docs_list_the_recipe_commands():
     assert len([c for c in COMMANDS if c[0] == "cee_us"]) >= 11
     assert len([c for c in COMMANDS if c[0] == "zero_shot"]) >= 4
     assert len([c for c in COMMANDS if c[0] == "evaluate"]) >= 6
