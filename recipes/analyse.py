@@ -40,6 +40,7 @@ from ceeus_torchrl.analysis.plots import plot_multistep_error
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.metrics import (
     error_table,
+    heldout_episodes,
     heldout_state_error,
     multistep_prediction_error,
 )
@@ -111,7 +112,7 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
     print(f"analyse: {len(models)} checkpoint(s) of {env} on {episodes} held-out episodes "
           f"(seed {cfg.seed}), horizon {horizon} -> {out_dir}")
     start = time.perf_counter()
-    heldout = task.heldout_episodes(episodes, cfg.seed, **env_kwargs)
+    heldout = heldout_episodes(env, episodes, cfg.seed, **env_kwargs)
     data_seconds = time.perf_counter() - start
     if heldout.batch_size[-1] < horizon:
         raise ConfigError(f"config error: horizon: {horizon} is longer than the held-out "

@@ -34,7 +34,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from ceeus_torchrl.analysis import heatmaps
+from ceeus_torchrl.analysis import heatmap_figures, heatmaps
 from ceeus_torchrl.envs import object_kwargs
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path, load_world_model
@@ -133,14 +133,14 @@ def draw(raw: DictConfig, out_dir: Path) -> None:
         iteration = model.checkpoint_extra.get("iteration")
         result.meta.update({"checkpoint": str(file), "iteration": iteration})
         png = out_dir / f"heatmap_{index:02d}_{_slug(label)}.png"
-        heatmaps.plot_heatmap(result, png, title=f"{label} ({env_name})")
+        heatmap_figures.plot_heatmap(result, png, title=f"{label} ({env_name})")
         results.append(result)
         rows.append({"label": label, "png": png.name, **result.summary()})
         print(f"  {label}: {result.values.shape[1]} x {result.values.shape[0]} cells x "
               f"{result.num_actions} actions in {result.seconds:.1f} s, disagreement "
               f"{result.values.min():.4g} .. {result.values.max():.4g} (mean {result.values.mean():.4g})")
     env.close()
-    heatmaps.plot_heatmap_panel(results, [r["label"] for r in rows], out_dir / "heatmaps_panel.png",
+    heatmap_figures.plot_heatmap_panel(results, [r["label"] for r in rows], out_dir / "heatmaps_panel.png",
                                 shared_scale=cfg.shared_scale,
                                 title=f"ensemble disagreement, {env_name}, seed {cfg.seed}")
     (out_dir / "heatmaps.json").write_text(json.dumps(

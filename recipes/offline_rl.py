@@ -158,8 +158,8 @@ def check_resumable(cfg: configs.OfflineRLConfig, run_dir: Path) -> None:
     saved_file = run_dir / "config.yaml"
     if not saved_file.is_file():
         return
-    saved = utils.flat_config(OmegaConf.to_container(OmegaConf.load(saved_file)))
-    now = utils.flat_config(OmegaConf.to_container(OmegaConf.structured(cfg)))
+    saved = runs.flat_config(OmegaConf.to_container(OmegaConf.load(saved_file)))
+    now = runs.flat_config(OmegaConf.to_container(OmegaConf.structured(cfg)))
     differ = [f"{k}: the run has {saved.get(k)!r}, the command line gives {now.get(k)!r}"
               for k in sorted(saved.keys() | now.keys())
               if k.split(".")[0] not in SETTINGS_KEPT_ON_RESUME and saved.get(k) != now.get(k)]

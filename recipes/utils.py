@@ -8,7 +8,6 @@ The library pieces the recipes compose live in the package
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.runs import find_resume_state
 from ceeus_torchrl.tasks import get_task
@@ -89,12 +89,6 @@ def latest_run(parent: Path, env: str, model: str,
     return max(found)[1] if found else None
 
 
-def hparams(cfg: configs.RecipeConfig) -> dict[str, object]:
-    """The config as flat scalar hparams (TensorBoard accepts no nesting, lists or None)."""
-    return {k: v if isinstance(v, (int, float, str, bool)) else str(v)
-            for k, v in flat_config(cfg).items()}
-
-
 def resolve_device(name: str) -> torch.device:
     """``auto`` picks CUDA when available, else CPU."""
     if name == "auto":
@@ -110,17 +104,6 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed % 2**32)
 
 
-@contextlib.contextmanager
-def torch_threads(threads: int | None) -> Iterator[None]:
-    """Run the block with ``threads`` torch threads (``None``: as they are), then restore."""
-    before = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
 RESUMABLE_KEYS = (
     "resume", "device", "num_threads", "logger", "wandb", "video", "video_steps",
     "plot_every", "checkpoint_every", "heatmap_every", "heatmap_bin_size", "collector", "ray",
@@ -131,23 +114,6 @@ RESUMABLE_KEYS = (
 
 ``collector`` and ``ray`` included: a run may be scaled out (or back) when
 it resumes; only a ``collector=single`` run resumed as one is exact."""
-
-
-def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
-    out = {}
-    for key, value in tree.items():
-        name = f"{prefix}{key}"
-        out.update(_flatten(value, f"{name}.") if isinstance(value, Mapping) else {name: value})
-    return out
-
-
-def flat_config(cfg: object) -> dict[str, object]:
-    """A config (dataclasses, DictConfig or dict) as ``{"a.b.c": value}`` (lists and ``None`` kept)."""
-    if dataclasses.is_dataclass(cfg):
-        cfg = dataclasses.asdict(cfg)
-    elif isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
-    return _flatten(cfg)
 
 
 def new_run_config(cfg: DictConfig, overrides: Iterable[str]) -> configs.FreePlayConfig:
@@ -176,11 +142,11 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
     :class:`ConfigError` listing the keys that differ.
     """
     overrides = list(overrides)
-    current, old = flat_config(cfg), flat_config(dict(saved))
+    current, old = runs.flat_config(cfg), runs.flat_config(dict(saved))
     named = configs.named_keys(overrides)
     extend = EXTENDABLE_KEY in named
     if not named <= current.keys():  # a group option: every key, the planner resolved
-        current = flat_config(new_run_config(cfg, overrides))
+        current = runs.flat_config(new_run_config(cfg, overrides))
         named = current.keys() | old.keys()
     conflicts = [
         f"{key}: the run has {old.get(key)!r}, the command line gives {current.get(key)!r}"

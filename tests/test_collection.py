@@ -26,7 +26,7 @@ import configs  # noqa: E402  (the free-play recipe's schema)
 from test_recipe_config import _load  # noqa: E402
 
 from ceeus_torchrl import builders, collection, runs  # noqa: E402
-from ceeus_torchrl.tasks import get_task  # noqa: E402
+from ceeus_torchrl.metrics import heldout_episodes, interaction_metrics  # noqa: E402
 
 CPU = torch.device("cpu")
 TINY = ("env=playground", "budget=smoke", "env.episode_length=4", "model.hidden=16",
@@ -144,15 +144,14 @@ def test_k_envs_collect_independent_full_length_episodes(k2_iteration):
 
 def test_k_env_data_feed_metrics_training_and_heldout_loss(k2_iteration):
     cfg, env, model, reward, data = k2_iteration
-    task = get_task("playground", "free_play")
     probe = collection.base_envs(env)[0]
-    batched = task.interaction_metrics(probe, data)
-    assert batched == task.interaction_metrics(probe, collection.flat_transitions(data))
+    batched = interaction_metrics("playground", probe, data)
+    assert batched == interaction_metrics("playground", probe, collection.flat_transitions(data))
     stats = collection.planning_metrics(data, 1, collection.weights_fingerprint(model, reward))
     assert stats["collector/stale_weight_steps"] == 0 and stats["time/planning"] > 0
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(16))
     buffer.extend(collection.flat_transitions(data))
-    heldout = task.heldout_episodes(1, 10, max_episode_steps=4, **cfg.env.env_kwargs())
+    heldout = heldout_episodes("playground", 1, 10, max_episode_steps=4, **cfg.env.env_kwargs())
     trainer = builders.make_trainer(cfg.model.train, model, seed=0)
     losses = runs.train_metrics(trainer.fit(buffer, held_out=heldout))
     assert torch.isfinite(torch.tensor([losses["train/loss"], losses["heldout/loss"]])).all()

@@ -13,13 +13,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from ceeus_torchrl.analysis.heatmap_figures import (
+    heatmap_for_free_play,
+    plot_heatmap,
+    plot_heatmap_panel,
+)
 from ceeus_torchrl.analysis.heatmaps import (
     disagreement_heatmap,
     heatmap_actions,
-    heatmap_for_free_play,
     make_heatmap_env,
-    plot_heatmap,
-    plot_heatmap_panel,
     recorded_state,
 )
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
@@ -68,6 +70,7 @@ def test_disagreement_rises_near_objects_the_agent_pushed(playground):
 
     env, state = playground
     data = directed_random_episodes(8, seed=1, max_episode_steps=150).reshape(-1)
+    torch.manual_seed(1)  # both inits seeded: the result does not depend on the tests before it
     untrained = GNNEnsemble.preset("playground", hidden=32)
     torch.manual_seed(0)
     model = GNNEnsemble.preset("playground", hidden=32)

@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from ceeus_torchrl import runs
+from ceeus_torchrl.runs import free_play
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -34,7 +35,9 @@ def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     from hydra import compose, initialize_config_dir
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import open_dict
+    from test_recipe_config import register_recipe
 
+    register_recipe("cee_us")  # another test may have stored another recipe's groups
     args = [*SMALL, f"output_dir={run_dir}", *overrides]
     with initialize_config_dir(str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose("cee_us", overrides=args, return_hydra_config=True)
@@ -102,7 +105,7 @@ def test_a_stop_anywhere_resumes_into_the_uninterrupted_run(uninterrupted, tmp_p
     point = {
         "mid_episode": (runs.RunProgress, "step", 45),  # iteration 2, round 2, step 5
         "mid_training": (torch.optim.Adam, "step", 3),  # iteration 2's training
-        "while_checkpointing": (runs, "save_checkpoint", 1),  # after iteration 1
+        "while_checkpointing": (free_play, "save_checkpoint", 1),  # after iteration 1
         "last_round_then_training": (runs.RunProgress, "training", 2),
     }[where]
     run_dir = tmp_path / "run"

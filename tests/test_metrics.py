@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from ceeus_torchrl.metrics import (
     construction_interaction_metrics,
     episode_score,
+    interaction_metrics,
     playground_interaction_metrics,
 )
 from ceeus_torchrl.tasks import get_task
@@ -65,9 +66,9 @@ def test_playground_wall_check_position_vs_original():
     original = playground_interaction_metrics(data, wall_check="original")
     assert original["rel_wall_time"] == pytest.approx(2 / 3)
     assert playground_interaction_metrics(data) == original  # the default: the published one
-    task = get_task("playground", "free_play")  # the task's metrics pass the switch on
-    assert task.interaction_metrics(None, data) == original
-    assert task.interaction_metrics(None, data, wall_check="position") == position
+    # The free play's metrics pass the switch on.
+    assert interaction_metrics("playground", None, data) == original
+    assert interaction_metrics("playground", None, data, wall_check="position") == position
     with pytest.raises(ValueError, match="wall_check"):
         playground_interaction_metrics(data, wall_check="velocity")
 

@@ -33,13 +33,17 @@ _REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register
 ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
 
 
-def _compose(recipe: str, *overrides: str):
-    """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
-    # One recipe's groups at a time, as in its own process (cee_us's env group
-    # would turn zero_shot's `env=` into a group override).
+def register_recipe(recipe: str) -> None:
+    """Store ``recipe``'s schema and groups alone, as in its own process (cee_us's env
+    group would turn zero_shot's ``env=`` into a group override)."""
     for group in ("env", "model", "model_preset", "intrinsic_reward", "task"):
         ConfigStore.instance().repo.pop(group, None)
     _REGISTER[recipe]()
+
+
+def _compose(recipe: str, *overrides: str):
+    """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
+    register_recipe(recipe)
     folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
                                    else "offline" if recipe == "offline_rl" else "")
     with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
@@ -144,10 +148,10 @@ def test_train_num_threads_applies_while_training():
     cfg = _load("cee_us", "env=playground", "model.train.num_threads=2")
     assert cfg.model.train.num_threads == 2
     before = utils.torch.get_num_threads()
-    with utils.torch_threads(cfg.model.train.num_threads):
+    with runs.torch_threads(cfg.model.train.num_threads):
         assert utils.torch.get_num_threads() == 2
     assert utils.torch.get_num_threads() == before
-    with utils.torch_threads(_load("cee_us").model.train.num_threads):
+    with runs.torch_threads(_load("cee_us").model.train.num_threads):
         assert utils.torch.get_num_threads() == before
 
 
@@ -387,7 +391,7 @@ def test_resumed_config_keeps_the_runs_settings():
                                ["output_dir=x", "device=cpu"])
     resumed = dataclasses.asdict(cfg)
     assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
-    flat_resumed, flat_saved = utils.flat_config(resumed), utils.flat_config(saved)
+    flat_resumed, flat_saved = runs.flat_config(resumed), runs.flat_config(saved)
     for key in flat_saved:
         if not utils._resumable(key):
             assert flat_resumed[key] == flat_saved[key], key

@@ -14,7 +14,7 @@ from torchrl.envs.utils import check_env_specs
 
 from ceeus_torchrl.envs import ENV_CLASSES, RoboDeskEnv
 from ceeus_torchrl.envs import robodesk as robodesk_module
-from ceeus_torchrl.metrics import robodesk_interaction_metrics
+from ceeus_torchrl.metrics import heldout_episodes, robodesk_interaction_metrics
 from ceeus_torchrl.tasks import desk, get_task
 
 HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
@@ -209,8 +209,8 @@ def test_free_play_task_and_its_held_out_set():
         8, 200, 10, 300)
     config = task.planner_config()
     assert (config.num_samples, config.num_elites) == (64, 5)
-    held = task.heldout_episodes(1, seed=5, max_episode_steps=30)
-    again = task.heldout_episodes(1, seed=5, max_episode_steps=30)
+    held = heldout_episodes("robodesk", 1, seed=5, max_episode_steps=30)
+    again = heldout_episodes("robodesk", 1, seed=5, max_episode_steps=30)
     assert held.shape == (1, 30) and torch.equal(held["action"], again["action"])
     assert torch.equal(held["next", "objects", "observation"], again["next", "objects", "observation"])
 

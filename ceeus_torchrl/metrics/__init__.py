@@ -7,6 +7,7 @@ from ceeus_torchrl.metrics.eval_data import (
     directed_random_episodes,
     uniform_random_episodes,
 )
+from ceeus_torchrl.metrics.free_play import heldout_episodes, interaction_metrics
 from ceeus_torchrl.metrics.interaction import (
     construction_interaction_metrics,
     playground_interaction_metrics,
@@ -31,7 +32,9 @@ __all__ = [
     "directed_random_episodes",
     "episode_score",
     "error_table",
+    "heldout_episodes",
     "heldout_state_error",
+    "interaction_metrics",
     "multistep_prediction_error",
     "playground_interaction_metrics",
     "robodesk_interaction_metrics",

@@ -242,7 +242,7 @@ def heldout_state_error(model: nn.Module, heldout: TensorDictBase, *,
 
     Args:
         model: a ``GNNEnsemble`` / ``MLPEnsemble`` or a tensor-level ensemble net.
-        heldout: transitions of any batch shape: ``task.heldout_episodes(...)``
+        heldout: transitions of any batch shape: ``heldout_episodes(...)``
             (``[episodes, T]``) or flat ``[N]``.
         chunk: transitions predicted per call (bounds the memory).
 

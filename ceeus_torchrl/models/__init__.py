@@ -37,12 +37,8 @@ from ceeus_torchrl.models.loss import (
 from ceeus_torchrl.models.mlp import MLPEnsemble, MLPEnsembleNet
 from ceeus_torchrl.models.normalizer import RunningNormalizer
 from ceeus_torchrl.models.presets import ENV_DIMS, TrainingPreset, training_preset
-from ceeus_torchrl.models.training import (
-    EnsembleTrainer,
-    TrainResult,
-    Transitions,
-    read_transitions,
-)
+from ceeus_torchrl.models.training import EnsembleTrainer, TrainResult
+from ceeus_torchrl.models.transitions import Transitions, read_transitions
 
 __all__: list[str] = [
     "CheckpointError",

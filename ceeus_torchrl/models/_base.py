@@ -475,7 +475,7 @@ class EnsembleWorldModel(TensorDictModule):
             tensor([1., 1.])
         """
         # Imported here: training.py imports this module.
-        from ceeus_torchrl.models.training import read_transitions
+        from ceeus_torchrl.models.transitions import read_transitions
 
         if isinstance(data, torch.Tensor):
             raise TypeError(

@@ -1,4 +1,5 @@
-"""No-autograd inference path of :class:`~ceeus_torchrl.models.GNNEnsembleNet`.
+"""No-autograd inference path of :class:`~ceeus_torchrl.models.GNNEnsembleNet` (the ``net``
+of every function here; typed ``nn.Module`` so that this module does not import ``gnn``).
 
 The training forward pass (``gnn.py``) runs all members at once in batched
 GEMMs, with autograd. Without autograd the net computes the same maths here,
@@ -11,9 +12,10 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
+from torch import nn
 
 from ceeus_torchrl.models.layers import (
     EnsembleMLP,
@@ -22,15 +24,12 @@ from ceeus_torchrl.models.layers import (
     off_diagonal,
 )
 
-if TYPE_CHECKING:
-    from ceeus_torchrl.models.gnn import GNNEnsembleNet
-
 __all__ = ["PreparedWeights", "inference_core", "inference_weights"]
 
 
 @torch.no_grad()
 def inference_weights(
-    net: GNNEnsembleNet, matmul_dtype: torch.dtype | None = None
+    net: nn.Module, matmul_dtype: torch.dtype | None = None
 ) -> dict[str, Any]:
     """Weights of the inference kernels of ``net`` (folded, contiguous).
 
@@ -104,7 +103,7 @@ def inference_weights(
 
 
 def inference_core(
-    net: GNNEnsembleNet, c: torch.Tensor, h: torch.Tensor, weights: dict[str, Any]
+    net: nn.Module, c: torch.Tensor, h: torch.Tensor, weights: dict[str, Any]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The net's normalised core without autograd, one member after another (same maths).
 
@@ -155,7 +154,7 @@ def inference_core(
 
 
 def _member_core(
-    net: GNNEnsembleNet,
+    net: nn.Module,
     member: int,
     weights: dict[str, Any],
     c: torch.Tensor,
@@ -238,12 +237,12 @@ class PreparedWeights:
         self.dtype: torch.dtype | None = None
 
     @staticmethod
-    def _versions(net: GNNEnsembleNet) -> tuple[int, ...]:
+    def _versions(net: nn.Module) -> tuple[int, ...]:
         return tuple(p._version for p in net.parameters())
 
     @contextmanager
     def block(
-        self, net: GNNEnsembleNet, matmul_dtype: torch.dtype | None = None
+        self, net: nn.Module, matmul_dtype: torch.dtype | None = None
     ) -> Iterator[None]:
         """Keep ``net``'s inference weights for the duration of the block.
 
@@ -275,7 +274,7 @@ class PreparedWeights:
                 self.versions = None
                 self.dtype = None
 
-    def current(self, net: GNNEnsembleNet) -> dict[str, Any]:
+    def current(self, net: nn.Module) -> dict[str, Any]:
         """The inference weights of ``net`` as they are now (cached inside a block).
 
         Args:

@@ -53,6 +53,7 @@ from torchrl.objectives import LossModule
 
 from ceeus_torchrl.keys import ACTION, AGENT_OBS, OBJECTS_OBS, OBJECTS_STATIC
 from ceeus_torchrl.models._base import EnsembleDynamicsNet
+from ceeus_torchrl.models.transitions import transition_entry
 
 __all__ = [
     "EnsembleBatchTransform",
@@ -136,14 +137,6 @@ def _checked_batch_args(ensemble_size: int, mode: str) -> int:
     if int(ensemble_size) < 1:
         raise ValueError(f"ensemble_size must be >= 1, got {ensemble_size}")
     return int(ensemble_size)
-
-
-def _transition_entry(td: TensorDictBase, key: NestedKey, what: str, expected: str) -> torch.Tensor:
-    """``td[key]``, or a ``KeyError`` saying who (``what``) missed it and what was ``expected``."""
-    value = td.get(key, None)
-    if value is None:
-        raise KeyError(f"{what}: the transitions lack {key!r}; expected {expected}")
-    return value
 
 
 def _member_permutations(
@@ -412,7 +405,7 @@ class EnsembleDeltaLoss(LossModule):
         self._out_keys = values
 
     def _read(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        return _transition_entry(tensordict, key, type(self).__name__,
+        return transition_entry(tensordict, key, type(self).__name__,
                                 f"the transition entries {self.in_keys}")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -51,8 +51,8 @@ from torchrl.envs.transforms.rnd import RunningMeanStd
 from torchrl.objectives import RNDLoss
 
 from ceeus_torchrl.keys import AGENT_OBS, OBJECTS_OBS
-from ceeus_torchrl.models.loss import _transition_entry
-from ceeus_torchrl.models.training import TrainerState, transitions_tensordict
+from ceeus_torchrl.models.training import TrainerState
+from ceeus_torchrl.models.transitions import transition_entry, transitions_tensordict
 
 __all__ = ["RNDFitResult", "RNDReward", "RNDTrainer"]
 
@@ -433,7 +433,7 @@ class RNDTrainer(TrainerState):
                     "('next', 'objects', 'observation'))")
         parts = []
         for key, trailing in ((("next", *AGENT_OBS), 1), (("next", *OBJECTS_OBS), 2)):
-            value = _transition_entry(td, key, "RNDTrainer.fit", expected)
+            value = transition_entry(td, key, "RNDTrainer.fit", expected)
             parts.append(value.reshape(-1, *value.shape[value.dim() - trailing :]))
         flat = self.rnd.flat_state(*parts)
         return flat.to(self.device)

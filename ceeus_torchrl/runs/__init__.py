@@ -3,11 +3,13 @@
 :mod:`~ceeus_torchrl.runs.state` writes and reads a free-play run's
 checkpoints and resume bundle; :mod:`~ceeus_torchrl.runs.stopping` turns
 Ctrl-C into a stop at the next safe point; :mod:`~ceeus_torchrl.runs.progress`
-shows the bar, the ETA and one line per iteration.
+shows the bar, the ETA and one line per iteration; :class:`FreePlay` is a free-play
+run as one object (collect a round, train, log, checkpoint, resume).
 """
 
 from __future__ import annotations
 
+from ceeus_torchrl.runs.free_play import FreePlay, Training
 from ceeus_torchrl.runs.methods import method_name
 from ceeus_torchrl.runs.metrics import rnd_metrics, train_metrics
 from ceeus_torchrl.runs.progress import (
@@ -21,7 +23,9 @@ from ceeus_torchrl.runs.state import (
     RESUME_FORMAT,
     Resumed,
     find_resume_state,
+    flat_config,
     free_play_data,
+    hparams,
     load_resume_state,
     logger_state,
     make_logger,
@@ -30,6 +34,7 @@ from ceeus_torchrl.runs.state import (
     rng_snapshot,
     save_checkpoint,
     saved_logger_kind,
+    torch_threads,
     truncate_csv_logs,
 )
 from ceeus_torchrl.runs.stopping import StopRequested, StopSignals
@@ -38,13 +43,17 @@ __all__ = [
     "RESUME_DIR",
     "RESUME_FORMAT",
     "EtaModel",
+    "FreePlay",
     "Resumed",
     "RunProgress",
     "StopRequested",
     "StopSignals",
+    "Training",
     "find_resume_state",
+    "flat_config",
     "format_seconds",
     "free_play_data",
+    "hparams",
     "iteration_line",
     "load_resume_state",
     "logger_state",
@@ -56,6 +65,7 @@ __all__ = [
     "rng_snapshot",
     "save_checkpoint",
     "saved_logger_kind",
+    "torch_threads",
     "train_metrics",
     "truncate_csv_logs",
 ]

@@ -8,18 +8,20 @@ and ``config.yaml``.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import os
 import random
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 from ceeus_torchrl.collection.envs import base_envs
@@ -296,3 +298,39 @@ def saved_logger_kind(state: Mapping[str, Any]) -> str:
         return state["kind"]
     local = state.get("local", {})
     return "wandb" if "id" in local else "csv" if "scalars" in local else "tensorboard"
+
+
+# ------------------------------------------------------------------ configs
+def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        out.update(_flatten(value, f"{name}.") if isinstance(value, Mapping) else {name: value})
+    return out
+
+
+def flat_config(cfg: object) -> dict[str, object]:
+    """A config (dataclasses, DictConfig or dict) as ``{"a.b.c": value}`` (lists and ``None`` kept)."""
+    if dataclasses.is_dataclass(cfg):
+        cfg = dataclasses.asdict(cfg)
+    elif isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    return _flatten(cfg)
+
+
+def hparams(cfg: object) -> dict[str, object]:
+    """The config as flat scalar hparams (TensorBoard accepts no nesting, lists or None)."""
+    return {k: v if isinstance(v, (int, float, str, bool)) else str(v)
+            for k, v in flat_config(cfg).items()}
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch threads (``None``: as they are), then restore."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

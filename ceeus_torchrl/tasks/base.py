@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 if TYPE_CHECKING:  # the planners package imports the envs, which import the tasks
-    from tensordict import TensorDictBase
 
     from ceeus_torchrl.planners.config import ICEMConfig
 
@@ -196,7 +195,8 @@ class Task:
 
 
 class FreePlayTask(Task):
-    """Base of the free-play tasks: no goal; the loop sizes of Table S1 and the metrics.
+    """Base of the free-play tasks: no goal; the loop sizes of Table S1 (what a free play
+    measures is in :mod:`ceeus_torchrl.metrics.free_play`).
 
     Attributes:
         episodes_per_iteration: episodes collected per free-play iteration.
@@ -205,16 +205,6 @@ class FreePlayTask(Task):
 
     episodes_per_iteration: ClassVar[int]
     iterations: ClassVar[int]
-
-    def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
-    ) -> dict[str, float]:
-        """How the agent interacted with the objects in ``transitions`` (fractions of steps)."""
-        raise NotImplementedError
-
-    def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
-        """A fixed set of episodes (batch ``[episodes, T]``) to test the world model on."""
-        raise NotImplementedError
 
 
 _REGISTRY: dict[tuple[str, str], Task] = {}

@@ -7,10 +7,6 @@ uses 0.8 (docs/deviations.md D4).
 
 from __future__ import annotations
 
-from typing import Any
-
-from tensordict import TensorDictBase
-
 from ceeus_torchrl.tasks.base import FreePlayTask, register_task
 
 
@@ -31,21 +27,3 @@ class ConstructionFreePlay(FreePlayTask):
     episodes_per_iteration = 20
     iterations = 300
     planner_original = {"init_std": 0.8}
-
-    def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
-    ) -> dict[str, float]:
-        """Blocks moved, lifted and flipped (``wall_check`` is PLAYGROUND's and unused here)."""
-        from ceeus_torchrl.metrics import construction_interaction_metrics
-
-        return construction_interaction_metrics(transitions, height_offset=env.height_offset)
-
-    def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
-        """A fixed model-test set of uniform random actions (the original ships none, docs/deviations.md D31)."""
-        from ceeus_torchrl.envs import ConstructionEnv
-        from ceeus_torchrl.metrics import uniform_random_episodes
-
-        env = ConstructionEnv(task="free_play", seed=seed, **env_kwargs)
-        data = uniform_random_episodes(env, episodes, seed)
-        env.close()
-        return data

@@ -7,10 +7,6 @@ each type). Table S3: σ_init 0.8, no kept or shifted elites (the original's
 
 from __future__ import annotations
 
-from typing import Any
-
-from tensordict import TensorDictBase
-
 from ceeus_torchrl.tasks.base import FreePlayTask, register_task
 
 
@@ -32,17 +28,3 @@ class PlaygroundFreePlay(FreePlayTask):
     iterations = 250
     planner = {"init_std": 0.8, "keep_elites": False, "shift_elites": False}
     planner_original = {"fraction_elites_reused": 0.1}
-
-    def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
-    ) -> dict[str, float]:
-        """Objects moved and time at the walls (``wall_check``: docs/deviations.md D18)."""
-        from ceeus_torchrl.metrics import playground_interaction_metrics
-
-        return playground_interaction_metrics(transitions, wall_check=wall_check)
-
-    def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
-        """A fixed model-test set: the original's directed random policy that pushes objects."""
-        from ceeus_torchrl.metrics import directed_random_episodes
-
-        return directed_random_episodes(episodes, seed, **env_kwargs)

@@ -8,10 +8,6 @@ RoboDesk controller); the rest is the CONSTRUCTION free-play controller,
 
 from __future__ import annotations
 
-from typing import Any
-
-from tensordict import TensorDictBase
-
 from ceeus_torchrl.tasks.base import FreePlayTask, register_task
 
 
@@ -34,21 +30,3 @@ class RoboDeskFreePlay(FreePlayTask):
     iterations = 300
     planner = {"num_samples": 64, "num_elites": 5}
     planner_original = {"init_std": 0.8}
-
-    def interaction_metrics(
-        self, env: Any, transitions: TensorDictBase, *, wall_check: str = "original"
-    ) -> dict[str, float]:
-        """The share of steps in which each kind of entity moved (``wall_check`` is unused)."""
-        from ceeus_torchrl.metrics import robodesk_interaction_metrics
-
-        return robodesk_interaction_metrics(transitions)
-
-    def heldout_episodes(self, episodes: int, seed: int, **env_kwargs: Any) -> TensorDictBase:
-        """A fixed model-test set of uniform random actions (docs/deviations.md D48)."""
-        from ceeus_torchrl.envs import RoboDeskEnv
-        from ceeus_torchrl.metrics import uniform_random_episodes
-
-        env = RoboDeskEnv(task="free_play", seed=seed, **env_kwargs)
-        data = uniform_random_episodes(env, episodes, seed)
-        env.close()
-        return data
