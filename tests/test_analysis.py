@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import matplotlib
 import pytest
 import torch
+from helpers import run_recipe as recipe
 from tensordict import TensorDict
-from test_evaluate import recipe  # noqa: I001  (the recipes' subprocess runner)
 from torch import nn
 
 from ceeus_torchrl.metrics import (
@@ -294,11 +293,7 @@ def test_plots_recipe_groups_the_seeds_of_a_method(tiny_runs, tmp_path):
 
 @pytest.mark.slow
 def test_plots_recipe_reads_the_csv_logs_without_a_resume_state(tiny_runs, tmp_path):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    try:
-        import plots as plots_recipe
-    finally:
-        sys.path.remove(str(ROOT / "recipes"))
+    import plots as plots_recipe  # recipes/ is on the path (tests/helpers.py)
     from_state = plots_recipe.state_history(tiny_runs[0])
     from_csv = plots_recipe.csv_history(tiny_runs[0])
     assert [h["iteration"] for h in from_state] == [h["iteration"] for h in from_csv] == [0, 1]

@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,9 +20,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
-sys.path.insert(0, str(RECIPES))
 import configs  # noqa: E402  (the free-play recipe's schema)
-from test_recipe_config import _load  # noqa: E402
+from helpers import load_config, loopback_only, worker_specs_of  # noqa: E402
 
 from ceeus_torchrl import builders, collection, runs  # noqa: E402
 from ceeus_torchrl.metrics import heldout_episodes, interaction_metrics  # noqa: E402
@@ -36,15 +34,7 @@ TINY = ("env=playground", "budget=smoke", "env.episode_length=4", "model.hidden=
 
 
 def _cfg(*overrides: str) -> configs.FreePlayConfig:
-    return _load("cee_us", *TINY, *overrides)
-
-
-def _specs(cfg: configs.FreePlayConfig, env, policy, seed: int):
-    """The workers' specs of a free-play config, as the recipe builds them."""
-    return collection.worker_specs(
-        env, policy, env=cfg.env, workers=cfg.collector.workers,
-        threads=cfg.collector.worker_threads, seed=seed, device=CPU, model=cfg.model,
-        planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
+    return load_config("cee_us", *TINY, *overrides)
 
 
 def _parts(cfg: configs.FreePlayConfig, num_envs: int):
@@ -166,7 +156,7 @@ def _scaled_out_run(collector_name: str, iterations: int = 2) -> dict:
     """
     cfg = _cfg("env.episodes_per_iteration=4", "env.num_envs=2", f"collector={collector_name}")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = _specs(cfg, env, policy, seed=cfg.seed)
+    specs = worker_specs_of(cfg, env, policy, seed=cfg.seed)
     steps = cfg.env.episodes_per_iteration * cfg.env.episode_length
     collector = collection.make_collector(cfg.collector, env=None, policy=policy, specs=specs,
                                           device=CPU, frames_per_batch=steps,
@@ -251,25 +241,10 @@ print("ray check passed")
 """
 
 
-def _loopback_only(command: list[str]) -> list[str] | None:
-    """``command`` inside a new network namespace with only the loopback (``unshare -n``).
-
-    Ray's own servers listen on every interface (Ray has no option to bind
-    them to 127.0.0.1), so the test keeps them on a network of one machine.
-    """
-    unshare, ip = shutil.which("unshare"), shutil.which("ip")
-    if unshare is None or ip is None:
-        return None
-    probe = subprocess.run([unshare, "-n", ip, "link", "set", "lo", "up"], capture_output=True)
-    if probe.returncode != 0:
-        return None
-    return [unshare, "-n", "sh", "-c", f'{ip} link set lo up && exec "$0" "$@"', *command]
-
-
 @pytest.mark.slow
 def test_ray_workers_plan_with_the_current_iterations_weights():
     pytest.importorskip("ray")
-    command = _loopback_only([sys.executable, "-c", _RAY_CHECK])
+    command = loopback_only([sys.executable, "-c", _RAY_CHECK])
     if command is None:
         pytest.skip("needs a loopback-only network namespace (unshare -n) for Ray's servers")
     env = {**__import__("os").environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
@@ -297,7 +272,7 @@ def test_collector_ray_without_ray_fails_at_start_up_naming_the_install(tmp_path
 def test_worker_specs_carry_the_trainers_weights_and_one_thread():
     cfg = _cfg("collector=multisync")
     env, model, reward, _, policy = _parts(cfg, num_envs=1)
-    specs = _specs(cfg, env, policy, seed=3)
+    specs = worker_specs_of(cfg, env, policy, seed=3)
     assert [s.threads for s in specs] == [1, 1]
     policy = collection.worker_policy(
         dataclasses.replace(specs[1], threads=torch.get_num_threads()))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -12,24 +11,19 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import ENV, run_recipe
 
 from ceeus_torchrl.tasks import get_task
 
 ROOT = Path(__file__).resolve().parents[1]
 from ceeus_torchrl import envs, evaluation  # noqa: E402
 
-ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 # A tiny planner and short episodes: the mechanics, not the success rates.
 TINY = ["planner.compile=false", "planner.planning_horizon=4", "planner.num_samples=8",
         "planner.num_elites=2", "planner.iterations=1", "episode_length=6", "workers=1"]
 
 
-def recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides],
-                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
+recipe = run_recipe  # the one subprocess runner (tests/helpers.py)
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +181,7 @@ def test_missing_run_is_named(tmp_path: Path):
 def test_ray_workers_play_the_same_episodes(runs: dict[str, Path], tmp_path: Path):
     """Two Ray actors give the scores of one in-process worker (run without a network)."""
     pytest.importorskip("ray")
-    from test_collection import _loopback_only
+    from helpers import loopback_only as _loopback_only
 
     command = _loopback_only([sys.executable, str(ROOT / "recipes" / "evaluate.py")])
     if command is None:

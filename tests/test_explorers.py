@@ -7,7 +7,6 @@ env of a batch, and run through the free-play loop with an exact resume.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -105,8 +104,7 @@ def test_unknown_env_names_the_envs_with_an_explorer():
 
 @pytest.mark.slow
 def test_scripted_free_play_stopped_mid_episode_resumes_exactly(tmp_path, monkeypatch):
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_long_runs import assert_same_run, run_in_process, sigint_on_call
+    from helpers import assert_same_run, run_in_process, sigint_on_call
 
     full = tmp_path / "full"
     assert run_in_process(full, "policy=scripted") is None

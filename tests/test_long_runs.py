@@ -17,61 +17,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
+from helpers import assert_same_run, final_state, run_in_process, sigint_on_call
 
 from ceeus_torchrl import runs
 from ceeus_torchrl.runs import free_play
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per_iteration=3",
          "num_threads=1")
-
-
-def run_in_process(run_dir: Path, *overrides: str) -> int | None:
-    """Run ``cee_us.py`` in this process as the command line would; its exit status (None: 0)."""
-    import cee_us
-    from hydra import compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import open_dict
-    from test_recipe_config import register_recipe
-
-    register_recipe("cee_us")  # another test may have stored another recipe's groups
-    args = [*SMALL, f"output_dir={run_dir}", *overrides]
-    with initialize_config_dir(str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("cee_us", overrides=args, return_hydra_config=True)
-        HydraConfig.instance().set_config(cfg)
-        with open_dict(cfg):
-            del cfg["hydra"]
-        try:
-            with runs.StopSignals() as stop:
-                cee_us.free_play(cfg, run_dir, args, stop)
-        except SystemExit as exit_:
-            if not isinstance(exit_.code, int):  # an error message: the caller checks it
-                raise
-            return exit_.code
-    return None
-
-
-def final_state(run_dir: Path) -> tuple[dict, TensorDict]:
-    state = torch.load(run_dir / "resume" / "state.pt", map_location="cpu", weights_only=True)
-    return state, TensorDict.load_memmap(run_dir / "resume" / "buffer" / "storage")
-
-
-def assert_same_run(a_dir: Path, b_dir: Path) -> None:
-    (a, buf_a), (b, buf_b) = final_state(a_dir), final_state(b_dir)
-    assert a["iteration"] == b["iteration"] and b["partial"] is None
-    for key, value in a["model"].items():
-        assert torch.equal(b["model"][key], value), f"model entry {key} differs"
-    assert len(buf_a) == len(buf_b)
-    for key in (("agent", "observation"), ("objects", "observation"), "action"):
-        assert torch.equal(buf_a[key], buf_b[key]), key
-    keys = ("iteration", "buffer_size", "train/loss", "interaction/rel_one_object_time")
-    assert [[h[k] for k in keys] for h in a["history"]] == [[h[k] for k in keys]
-                                                            for h in b["history"]]
-    rows = (b_dir / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
-    assert [int(r.split(",")[0]) for r in rows] == list(range(a["iteration"]))
 
 
 @pytest.fixture(scope="module")
@@ -79,21 +33,6 @@ def uninterrupted(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("full") / "run"
     assert run_in_process(run_dir) is None
     return run_dir
-
-
-def sigint_on_call(monkeypatch, owner: object, name: str, call: int) -> list[int]:
-    """Send SIGINT to this process during the ``call``-th call of ``owner.name``."""
-    original, calls = getattr(owner, name), [0]
-
-    def wrapped(*args, **kwargs):
-        calls[0] += 1
-        out = original(*args, **kwargs)
-        if calls[0] == call:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(owner, name, wrapped)
-    return calls
 
 
 @pytest.mark.slow

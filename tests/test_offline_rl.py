@@ -5,14 +5,13 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from test_recipes import run_recipe
+from test_recipes import run_recipe  # with one torch thread
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -254,14 +253,11 @@ def playground_data(tmp_path_factory) -> tuple[Path, Path]:
 
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     """``offline_rl.py`` in this process, as its command line runs it; the exit status (None: 0)."""
-    sys.path.insert(0, str(ROOT / "recipes"))
     import configs
     import offline_rl
-    from test_recipe_config import (
-        _compose,  # other recipes' groups out of the ConfigStore
-    )
+    from helpers import compose_recipe  # other recipes' groups out of the ConfigStore
 
-    cfg = _compose("offline_rl", *overrides, f"output_dir={run_dir}")
+    cfg = compose_recipe("offline_rl", *overrides, f"output_dir={run_dir}")
     try:
         with runs.StopSignals() as stop:
             offline_rl.offline_rl(configs.load(cfg), run_dir, stop)

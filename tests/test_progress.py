@@ -6,19 +6,15 @@ from __future__ import annotations
 import doctest
 import importlib
 import math
-import sys
-from pathlib import Path
 
+import helpers  # noqa: F401  (it puts recipes/ on the path)
 import pytest
 
 from ceeus_torchrl import runs
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
 
 @pytest.mark.parametrize("name", ["utils", "configs"])
 def test_recipe_docstring_examples(name):
-    sys.path.insert(0, str(RECIPES))
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_recipe_config import _load
+from helpers import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -68,7 +68,7 @@ def test_readme_recipe_command_lines_are_valid(recipe, args):
     # Hydra's flags aside; a --multirun sweep is checked at its first value (a list is one value).
     overrides = [a if "=[" in a else a.split(",")[0]
                  for a in shlex.split(args) if not a.startswith("-") and a != "job"]
-    _load(recipe, *overrides)
+    load_config(recipe, *overrides)
 
 
 def test_the_docs_list_the_recipe_commands():

@@ -3,55 +3,27 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.config_store import ConfigStore
+
+# helpers first: it puts recipes/ (the recipes' own modules) on the path.
+from helpers import compose_recipe, load_config
 
 from ceeus_torchrl.models import training_preset
 from ceeus_torchrl.tasks import get_task, task_names
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-sys.path.insert(0, str(RECIPES))
-import utils  # noqa: E402
-
 # isort: split
-import configs  # noqa: E402
+import configs
 
-from ceeus_torchrl import builders, runs  # noqa: E402
-from ceeus_torchrl.errors import ConfigError  # noqa: E402
-from ceeus_torchrl.sections import PlaygroundSection  # noqa: E402
+from ceeus_torchrl import builders, runs
+from ceeus_torchrl.errors import ConfigError
+from ceeus_torchrl.sections import PlaygroundSection
+
+import utils
 
 ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
-_REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
-             "evaluate": configs.register_evaluate, "heatmaps": configs.register_heatmaps,
-             "analyse": configs.register_analyse, "plots": configs.register_plots,
-             "offline_rl": configs.register_offline_rl}
-ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
-
-
-def register_recipe(recipe: str) -> None:
-    """Store ``recipe``'s schema and groups alone, as in its own process (cee_us's env
-    group would turn zero_shot's ``env=`` into a group override)."""
-    for group in ("env", "model", "model_preset", "intrinsic_reward", "task"):
-        ConfigStore.instance().repo.pop(group, None)
-    _REGISTER[recipe]()
-
-
-def _compose(recipe: str, *overrides: str):
-    """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
-    register_recipe(recipe)
-    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
-                                   else "offline" if recipe == "offline_rl" else "")
-    with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
-        return compose(config_name=recipe, overrides=list(overrides))
-
-
-def _load(recipe: str, *overrides: str):
-    return configs.load(_compose(recipe, *overrides))
 
 
 def _planner(section) -> dict:
@@ -63,7 +35,7 @@ def _planner(section) -> dict:
 # ------------------------------------------------- paper and original values
 @pytest.mark.parametrize("env", ["playground", "construction"])
 def test_free_play_defaults_come_from_the_registry(env):
-    cfg = _load("cee_us", f"env={env}")
+    cfg = load_config("cee_us", f"env={env}")
     task = get_task(env, "free_play")
     assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
     assert cfg.env.episode_length == task.episode_length(task.num_objects)
@@ -85,7 +57,7 @@ def test_free_play_defaults_come_from_the_registry(env):
 )
 def test_free_play_defaults_are_the_published_runs(env, steps, episodes, iterations, hidden, lr,
                                                    wd, init_std):
-    cfg = _load("cee_us", f"env={env}")
+    cfg = load_config("cee_us", f"env={env}")
     assert (cfg.env.episode_length, cfg.env.episodes_per_iteration) == (steps, episodes)
     assert cfg.env.episode_length * cfg.env.episodes_per_iteration == 2000
     assert cfg.env.iterations == iterations
@@ -100,44 +72,44 @@ def test_free_play_defaults_are_the_published_runs(env, steps, episodes, iterati
 
 
 def test_free_play_wall_check_defaults_to_the_original():
-    assert _load("cee_us", "env=playground").wall_check == "original"  # D18, as published
-    assert _load("cee_us", "env=playground", "wall_check=position").wall_check == "position"
+    assert load_config("cee_us", "env=playground").wall_check == "original"  # D18, as published
+    assert load_config("cee_us", "env=playground", "wall_check=position").wall_check == "position"
 
 
 def test_playground_env_holds_one_object_of_each_type():
-    cfg = _load("cee_us", "env=playground")
+    cfg = load_config("cee_us", "env=playground")
     assert cfg.env.env_kwargs() == {"objects": ["cube", "cube_light", "cylinder", "pyramid"]}
-    assert _load("cee_us", "env.num_blocks=6").env.env_kwargs() == {"num_blocks": 6}
+    assert load_config("cee_us", "env.num_blocks=6").env.env_kwargs() == {"num_blocks": 6}
 
 
 def test_mlp_baseline_is_table_s7():
-    cfg = _load("cee_us", "env=construction", "model=mlp")
+    cfg = load_config("cee_us", "env=construction", "model=mlp")
     assert (cfg.model.hidden, cfg.model.num_layers) == (256, 3)
     assert (cfg.model.train.batch_size, cfg.model.train.epochs) == (256, 50)
     assert not hasattr(cfg.model, "message_passing_rounds")
-    cfg = _load("cee_us", "env=playground", "model=mlp")
+    cfg = load_config("cee_us", "env=playground", "model=mlp")
     assert (cfg.model.hidden, cfg.model.train.batch_size) == (128, 128)
 
 
 def test_collection_defaults_one_thread_one_env_in_this_process():
-    cfg = _load("cee_us")
+    cfg = load_config("cee_us")
     assert (cfg.num_threads, cfg.env.num_envs) == (1, 1)
     assert (cfg.collector.name, cfg.collector.workers, cfg.collector.worker_threads) == (
         "single", 1, 1)
     assert cfg.ray.address is None and cfg.envs_per_iteration == 1
     for name in ("multisync", "ray"):
-        scaled = _load("cee_us", f"collector={name}", "env.num_envs=5")
+        scaled = load_config("cee_us", f"collector={name}", "env.num_envs=5")
         assert (scaled.collector.name, scaled.collector.workers) == (name, 2)
         assert scaled.envs_per_iteration == 10  # 20 CONSTRUCTION episodes: 2 batches of 10
-    assert _load("cee_us", "num_threads=null").num_threads is None
-    assert _load("zero_shot", "task=push", "checkpoint=x").num_threads == 1
+    assert load_config("cee_us", "num_threads=null").num_threads is None
+    assert load_config("zero_shot", "task=push", "checkpoint=x").num_threads == 1
 
 
 @pytest.mark.parametrize("value", [True, False])
 def test_train_compile_reaches_the_trainer(value):
     from ceeus_torchrl.models import GNNEnsemble
 
-    cfg = _load("cee_us", "env=playground", f"model.train.compile={value}")
+    cfg = load_config("cee_us", "env=playground", f"model.train.compile={value}")
     trainer = builders.make_trainer(cfg.model.train, GNNEnsemble.preset("playground", hidden=8),
                                  seed=0)
     assert trainer.compiled is value
@@ -145,18 +117,18 @@ def test_train_compile_reaches_the_trainer(value):
 
 
 def test_train_num_threads_applies_while_training():
-    cfg = _load("cee_us", "env=playground", "model.train.num_threads=2")
+    cfg = load_config("cee_us", "env=playground", "model.train.num_threads=2")
     assert cfg.model.train.num_threads == 2
     before = utils.torch.get_num_threads()
     with runs.torch_threads(cfg.model.train.num_threads):
         assert utils.torch.get_num_threads() == 2
     assert utils.torch.get_num_threads() == before
-    with runs.torch_threads(_load("cee_us").model.train.num_threads):
+    with runs.torch_threads(load_config("cee_us").model.train.num_threads):
         assert utils.torch.get_num_threads() == before
 
 
 def test_smoke_budget_shrinks_every_loop():
-    cfg = _load("cee_us", "env=playground", "budget=smoke")
+    cfg = load_config("cee_us", "env=playground", "budget=smoke")
     assert cfg.env.iterations <= 2 and cfg.env.episode_length <= 10
     assert cfg.planner.num_samples <= 16 and cfg.model.train.epochs <= 2
     assert not cfg.planner.compile and not cfg.model.train.compile
@@ -164,7 +136,7 @@ def test_smoke_budget_shrinks_every_loop():
 
 @pytest.mark.parametrize("env,name", ZERO_SHOT_TASKS)
 def test_zero_shot_task_options_come_from_the_registry(env, name):
-    cfg = _load("zero_shot", f"env={env}", f"task={name}", "checkpoint=x")
+    cfg = load_config("zero_shot", f"env={env}", f"task={name}", "checkpoint=x")
     task = get_task(env, name)
     assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
     assert (cfg.env, cfg.task.env, cfg.task.name) == (env, env, name)
@@ -173,55 +145,55 @@ def test_zero_shot_task_options_come_from_the_registry(env, name):
 
 
 def test_zero_shot_table_s4_values():
-    throw = _load("zero_shot", "task=throw", "checkpoint=x").planner
+    throw = load_config("zero_shot", "task=throw", "checkpoint=x").planner
     assert (throw.planning_horizon, throw.noise_beta) == (35, 2.0)
-    push = _load("zero_shot", "task=push", "checkpoint=x")
+    push = load_config("zero_shot", "task=push", "checkpoint=x")
     assert (push.env, push.planner.planning_horizon, push.planner.init_std) == ("playground", 40, 0.8)
-    stack = _load("zero_shot", "task=stack", "checkpoint=x").planner
+    stack = load_config("zero_shot", "task=stack", "checkpoint=x").planner
     assert (stack.use_mean_actions, stack.cost_along_trajectory) == (False, "best")
 
 
 def test_zero_shot_env_arguments_come_from_the_task():
-    push = _load("zero_shot", "task=push", "checkpoint=x", "num_objects=6",
+    push = load_config("zero_shot", "task=push", "checkpoint=x", "num_objects=6",
                  "task.reward_form=paper")
     assert push.task_spec().env_kwargs() == {
         "objects": get_task("playground", "push").object_types(6),  # the push6 mix
         "reward_form": "paper", "success_form": "original",
     }
     assert push.task_spec().env_kwargs()["objects"].count("pyramid") == 2
-    stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3")
+    stack = load_config("zero_shot", "task=stack", "checkpoint=x", "num_objects=3")
     assert stack.task_spec().env_kwargs() == {"num_blocks": 3, "reward_form": "original",
                                   "success_form": "paper"}
-    stack = _load("zero_shot", "task=stack", "checkpoint=x", "num_objects=3",
+    stack = load_config("zero_shot", "task=stack", "checkpoint=x", "num_objects=3",
                   "task.reward_form=paper")
     assert stack.task_spec().env_kwargs() == {"num_blocks": 3, "reward_form": "paper", "success_form": "paper"}
 
 
 def test_zero_shot_forms_default_to_the_published_ones():
     """Each task option defaults to the forms behind the published numbers (the original's)."""
-    push = _load("zero_shot", "task=push", "checkpoint=x").task
+    push = load_config("zero_shot", "task=push", "checkpoint=x").task
     assert (push.reward_form, push.success_form) == ("original", "original")
-    stack = _load("zero_shot", "task=stack", "checkpoint=x").task
+    stack = load_config("zero_shot", "task=stack", "checkpoint=x").task
     assert (stack.reward_form, stack.success_form) == ("original", "paper")  # no original success
-    paper = _load("zero_shot", "task=push", "checkpoint=x", "task.reward_form=paper",
+    paper = load_config("zero_shot", "task=push", "checkpoint=x", "task.reward_form=paper",
                   "task.success_form=paper").task
     assert (paper.reward_form, paper.success_form) == ("paper", "paper")
     for env, name in ZERO_SHOT_TASKS:
         task = get_task(env, name)
-        section = _load("zero_shot", f"env={env}", f"task={name}", "checkpoint=x").task
+        section = load_config("zero_shot", f"env={env}", f"task={name}", "checkpoint=x").task
         assert (section.reward_form, section.success_form) == (
             task.published_reward_form, task.published_success_form), name
 
 
 # ------------------------------------------------------- planner.profile
 def _resolved(recipe: str, task, *overrides: str):
-    cfg = _load(recipe, *overrides)
+    cfg = load_config(recipe, *overrides)
     return configs.resolve_planner(cfg, task, overrides).planner
 
 
 def test_default_profile_holds_the_tasks_original_values():
     construction = get_task("construction", "free_play")
-    assert _load("cee_us", "env=construction").planner.profile == "original"
+    assert load_config("cee_us", "env=construction").planner.profile == "original"
     default = _resolved("cee_us", construction)
     assert (default.profile, default.init_std) == ("original", 0.8)  # D4
     explicit = _resolved("cee_us", construction, "planner.profile=original")
@@ -304,7 +276,7 @@ def test_paper_profile_keeps_values_named_on_the_command_line_even_the_originals
 )
 def test_free_play_bad_values_exit_naming_the_key(overrides, named):
     with pytest.raises(SystemExit) as exit_:
-        _load("cee_us", "env=playground", *overrides)
+        load_config("cee_us", "env=playground", *overrides)
     message = str(exit_.value.code)
     assert message.startswith("config error: ") and "\n" not in message
     assert f" {named}" in message, message
@@ -313,9 +285,9 @@ def test_free_play_bad_values_exit_naming_the_key(overrides, named):
 @pytest.mark.parametrize("blocks", [0, 9])
 def test_construction_block_count_is_checked(blocks):
     with pytest.raises(SystemExit, match=r"^config error: env.num_blocks: .*1\.\.8"):
-        _load("cee_us", "env=construction", f"env.num_blocks={blocks}")
+        load_config("cee_us", "env=construction", f"env.num_blocks={blocks}")
     with pytest.raises(SystemExit, match="num_objects"):
-        _load("zero_shot", "task=stack", "checkpoint=x", f"num_objects={blocks}")
+        load_config("zero_shot", "task=stack", "checkpoint=x", f"num_objects={blocks}")
 
 
 @pytest.mark.parametrize(
@@ -328,7 +300,7 @@ def test_construction_block_count_is_checked(blocks):
 )
 def test_free_play_wrong_types_and_keys_fail_to_compose(overrides, named):
     with pytest.raises(Exception) as error:  # noqa: B017 - Hydra's composition error
-        _compose("cee_us", "env=playground", *overrides)
+        compose_recipe("cee_us", "env=playground", *overrides)
     assert named in f"{error.value} {error.value.__cause__}"
 
 
@@ -344,7 +316,7 @@ def test_free_play_wrong_types_and_keys_fail_to_compose(overrides, named):
 )
 def test_zero_shot_bad_values_exit_naming_the_key(overrides, named):
     with pytest.raises(SystemExit) as exit_:
-        _load("zero_shot", *overrides)
+        load_config("zero_shot", *overrides)
     assert named in str(exit_.value.code)
 
 
@@ -358,7 +330,7 @@ def test_zero_shot_bad_values_exit_naming_the_key(overrides, named):
 )
 def test_free_play_accepts_the_readme_overrides(override):
     key, value = override.split("=")
-    cfg = _load("cee_us", override)
+    cfg = load_config("cee_us", override)
     got = cfg
     for part in key.split("."):
         got = getattr(got, part)
@@ -366,7 +338,7 @@ def test_free_play_accepts_the_readme_overrides(override):
 
 
 def test_zero_shot_accepts_the_readme_options():
-    cfg = _load("zero_shot", "env=playground", "task=push", "checkpoint=runs/x", "num_objects=6",
+    cfg = load_config("zero_shot", "env=playground", "task=push", "checkpoint=runs/x", "num_objects=6",
                 "task.episode_length=20", "episodes=3", "task.reward_form=original",
                 "task.success_form=original", "video=true")
     assert (cfg.num_objects, cfg.task.episode_length, cfg.episodes, cfg.video) == (6, 20, 3, True)
@@ -376,18 +348,18 @@ def test_zero_shot_accepts_the_readme_options():
 # ------------------------------------------------------------------ resume
 def _new_run(*overrides: str):
     """The config a new free-play run saves, as ``cee_us.py`` gets it."""
-    return utils.new_run_config(_compose("cee_us", *overrides), overrides)
+    return utils.new_run_config(compose_recipe("cee_us", *overrides), overrides)
 
 
 def _resume(saved, *overrides: str):
-    return utils.resumed_config(_compose("cee_us", *overrides), dataclasses.asdict(saved),
+    return utils.resumed_config(compose_recipe("cee_us", *overrides), dataclasses.asdict(saved),
                                 overrides)
 
 
 def test_resumed_config_keeps_the_runs_settings():
     saved = dataclasses.asdict(_new_run("env=playground", "budget=smoke", "seed=4"))
     # The command line names only output_dir (and a resumable key): the run's own settings return.
-    cfg = utils.resumed_config(_compose("cee_us", "output_dir=x", "device=cpu"), saved,
+    cfg = utils.resumed_config(compose_recipe("cee_us", "output_dir=x", "device=cpu"), saved,
                                ["output_dir=x", "device=cpu"])
     resumed = dataclasses.asdict(cfg)
     assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
@@ -398,13 +370,13 @@ def test_resumed_config_keeps_the_runs_settings():
     assert isinstance(cfg.env, PlaygroundSection)
     # Threads and the compiled training step may change on resume; the rest of model may not.
     overrides = ["model.train.num_threads=2", "model.train.compile=false"]
-    cfg = utils.resumed_config(_compose("cee_us", *overrides), saved, overrides)
+    cfg = utils.resumed_config(compose_recipe("cee_us", *overrides), saved, overrides)
     assert (cfg.model.train.num_threads, cfg.model.train.compile) == (2, False)
     assert cfg.model.train.epochs == saved["model"]["train"]["epochs"]
     with pytest.raises(ConfigError, match="model.train.lr"):
-        utils.resumed_config(_compose("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
+        utils.resumed_config(compose_recipe("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
     with pytest.raises(ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
-        utils.resumed_config(_compose("cee_us", "seed=3", "planner.num_samples=8"), saved,
+        utils.resumed_config(compose_recipe("cee_us", "seed=3", "planner.num_samples=8"), saved,
                              ["seed=3", "planner.num_samples=8"])
 
 

@@ -10,26 +10,22 @@ import sys
 import time
 from pathlib import Path
 
+import helpers
 import pytest
 import torch
-from tensordict import TensorDict
-from test_evaluate import (
-    recipe as evaluate,  # no num_threads: evaluate.py has worker_threads
+from helpers import (
+    run_recipe as evaluate,  # no num_threads: evaluate.py has worker_threads
 )
+from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
 HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
-ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+ENV = helpers.ENV
 
 
 def run_recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / script), *overrides, "num_threads=1"],
-        cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
+    """The one subprocess runner (tests/helpers.py), with one torch thread."""
+    return helpers.run_recipe(script, *overrides, "num_threads=1", check=check)
 
 
 def free_play(run_dir: Path, env: str, *extra: str) -> subprocess.CompletedProcess:

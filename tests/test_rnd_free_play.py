@@ -9,18 +9,19 @@ option's settings reach the module.
 from __future__ import annotations
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
 # isort: split
-from test_collection import _specs  # noqa: E402
-from test_long_runs import assert_same_run, final_state, run_in_process, sigint_on_call  # noqa: E402
-from test_recipe_config import _load  # noqa: E402
+from helpers import (  # noqa: E402
+    assert_same_run,
+    final_state,
+    load_config,
+    run_in_process,
+    sigint_on_call,
+    worker_specs_of,
+)
 
 from ceeus_torchrl import builders, collection, envs  # noqa: E402
 from ceeus_torchrl.rewards import RNDReward, RNDTrainer  # noqa: E402
@@ -30,10 +31,10 @@ CPU = torch.device("cpu")
 
 # ------------------------------------------------------------------ config
 def test_rnd_option_plans_with_one_model_and_the_library_defaults():
-    cfg = _load("cee_us", "env=playground", "intrinsic_reward=rnd")
+    cfg = load_config("cee_us", "env=playground", "intrinsic_reward=rnd")
     assert cfg.intrinsic_reward.name == "rnd" and cfg.model.ensemble_size == 1
     assert cfg.method == "GNN + RND"
-    assert _load("cee_us", "env=playground", "model=mlp", "intrinsic_reward=rnd").method == (
+    assert load_config("cee_us", "env=playground", "model=mlp", "intrinsic_reward=rnd").method == (
         "MLP + RND")
     # The option's values are the library's defaults, and each reaches its module.
     reward = RNDReward(4, 6, 4)
@@ -43,7 +44,7 @@ def test_rnd_option_plans_with_one_model_and_the_library_defaults():
     lr = trainer.optimizer.param_groups[0]["lr"]
     assert (section.lr, section.batch_size, section.epochs) == (lr, trainer.batch_size,
                                                                 trainer.epochs)
-    cfg = _load("cee_us", "env=playground", "intrinsic_reward=rnd", "intrinsic_reward.hidden=32",
+    cfg = load_config("cee_us", "env=playground", "intrinsic_reward=rnd", "intrinsic_reward.hidden=32",
                 "intrinsic_reward.rep_dim=8", "intrinsic_reward.lr=0.01",
                 "intrinsic_reward.epochs=3", "intrinsic_reward.batch_size=7",
                 "intrinsic_reward.obs_clip=2.0")
@@ -56,21 +57,21 @@ def test_rnd_option_plans_with_one_model_and_the_library_defaults():
     assert trainer.optimizer.param_groups[0]["lr"] == 0.01
     assert (trainer.epochs, trainer.batch_size) == (3, 7)
     assert builders.make_rnd_trainer(
-        _load("cee_us", "env=playground").intrinsic_reward, reward, seed=0) is None
+        load_config("cee_us", "env=playground").intrinsic_reward, reward, seed=0) is None
 
 
 def test_an_ensemble_with_rnd_is_an_option_and_disagreement_needs_two_members():
-    cfg = _load("cee_us", "env=playground", "intrinsic_reward=rnd", "model.ensemble_size=5")
+    cfg = load_config("cee_us", "env=playground", "intrinsic_reward=rnd", "model.ensemble_size=5")
     assert cfg.model.ensemble_size == 5
     with pytest.raises(SystemExit, match=r"model.ensemble_size: .*>= 2 with intrinsic_reward"):
-        _load("cee_us", "env=playground", "model.ensemble_size=1")
+        load_config("cee_us", "env=playground", "model.ensemble_size=1")
     with pytest.raises(SystemExit, match="intrinsic_reward.epochs"):
-        _load("cee_us", "env=playground", "intrinsic_reward=rnd", "intrinsic_reward.epochs=0")
+        load_config("cee_us", "env=playground", "intrinsic_reward=rnd", "intrinsic_reward.epochs=0")
 
 
 def test_workers_plan_with_the_trainers_rnd_weights():
     """A worker's policy carries the RND networks and statistics of the trainer's."""
-    cfg = _load("cee_us", "env=playground", "budget=smoke", "intrinsic_reward=rnd",
+    cfg = load_config("cee_us", "env=playground", "budget=smoke", "intrinsic_reward=rnd",
                 "collector=multisync", "model.hidden=16")
     env = envs.make_env("playground", "free_play", device=CPU, seed=0, max_episode_steps=10)
     model = builders.make_world_model(cfg.model, env)
@@ -79,7 +80,7 @@ def test_workers_plan_with_the_trainers_rnd_weights():
     planner = builders.make_planner(cfg.planner.icem(), env, model, reward, seed=0, compile=False,
                                  matmul_dtype="float32")
     policy = collection.PlanningPolicy(planner, model, reward)
-    specs = _specs(cfg, env, policy, seed=0)
+    specs = worker_specs_of(cfg, env, policy, seed=0)
     worker = collection.worker_policy(
         dataclasses.replace(specs[0], threads=torch.get_num_threads()))
     assert isinstance(worker.reward, RNDReward)

@@ -1,0 +1,153 @@
+"""What several test modules share: the recipe runners (a command line in a fresh
+interpreter, or a recipe in this process), the recipes' configs, and the checks of an
+exact resume. Importable as ``helpers`` from every test (``tests/conftest.py`` makes
+``tests/`` importable); ``recipes/`` is put on the path here, once, for the recipes'
+own modules (``configs``, ``cee_us``), which are scripts, not a package."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ROOT / "recipes"
+if str(RECIPES) not in sys.path:
+    sys.path.insert(0, str(RECIPES))
+
+import configs  # noqa: E402  (the recipes' schemas)
+
+from ceeus_torchrl import collection, runs  # noqa: E402
+
+ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+"""A recipe's environment: one OpenMP thread, Hydra's one-line errors."""
+CPU = torch.device("cpu")
+SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per_iteration=3",
+         "num_threads=1")
+"""The small PLAYGROUND free play the in-process runs use (3 iterations of 3 rounds)."""
+
+
+def run_recipe(script: str, *overrides: str, check: bool = True, timeout: float = 900,
+               cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    """``python recipes/<script> overrides...`` in a fresh interpreter, as a user runs it."""
+    proc = subprocess.run([sys.executable, str(RECIPES / script), *overrides], cwd=cwd, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
+             "evaluate": configs.register_evaluate, "heatmaps": configs.register_heatmaps,
+             "analyse": configs.register_analyse, "plots": configs.register_plots,
+             "offline_rl": configs.register_offline_rl}
+ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
+
+
+def register_recipe(recipe: str) -> None:
+    """Store ``recipe``'s schema and groups alone, as in its own process (cee_us's env
+    group would turn zero_shot's ``env=`` into a group override)."""
+    for group in ("env", "model", "model_preset", "intrinsic_reward", "task"):
+        ConfigStore.instance().repo.pop(group, None)
+    REGISTER[recipe]()
+
+
+def compose_recipe(recipe: str, *overrides: str):
+    """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
+    register_recipe(recipe)
+    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
+                                   else "offline" if recipe == "offline_rl" else "")
+    with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
+        return compose(config_name=recipe, overrides=list(overrides))
+
+
+def load_config(recipe: str, *overrides: str):
+    return configs.load(compose_recipe(recipe, *overrides))
+
+
+def run_in_process(run_dir: Path, *overrides: str) -> int | None:
+    """Run ``cee_us.py`` in this process as the command line would; its exit status (None: 0)."""
+    import cee_us
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+    register_recipe("cee_us")  # another test may have stored another recipe's groups
+    args = [*SMALL, f"output_dir={run_dir}", *overrides]
+    with initialize_config_dir(str(RECIPES / "config"), version_base="1.3"):
+        cfg = compose("cee_us", overrides=args, return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        try:
+            with runs.StopSignals() as stop:
+                cee_us.free_play(cfg, run_dir, args, stop)
+        except SystemExit as exit_:
+            if not isinstance(exit_.code, int):  # an error message: the caller checks it
+                raise
+            return exit_.code
+    return None
+
+
+def final_state(run_dir: Path) -> tuple[dict, TensorDict]:
+    state = torch.load(run_dir / "resume" / "state.pt", map_location="cpu", weights_only=True)
+    return state, TensorDict.load_memmap(run_dir / "resume" / "buffer" / "storage")
+
+
+def assert_same_run(a_dir: Path, b_dir: Path) -> None:
+    (a, buf_a), (b, buf_b) = final_state(a_dir), final_state(b_dir)
+    assert a["iteration"] == b["iteration"] and b["partial"] is None
+    for key, value in a["model"].items():
+        assert torch.equal(b["model"][key], value), f"model entry {key} differs"
+    assert len(buf_a) == len(buf_b)
+    for key in (("agent", "observation"), ("objects", "observation"), "action"):
+        assert torch.equal(buf_a[key], buf_b[key]), key
+    keys = ("iteration", "buffer_size", "train/loss", "interaction/rel_one_object_time")
+    assert [[h[k] for k in keys] for h in a["history"]] == [[h[k] for k in keys]
+                                                            for h in b["history"]]
+    rows = (b_dir / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == list(range(a["iteration"]))
+
+
+def sigint_on_call(monkeypatch, owner: object, name: str, call: int) -> list[int]:
+    """Send SIGINT to this process during the ``call``-th call of ``owner.name``."""
+    original, calls = getattr(owner, name), [0]
+
+    def wrapped(*args, **kwargs):
+        calls[0] += 1
+        out = original(*args, **kwargs)
+        if calls[0] == call:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(owner, name, wrapped)
+    return calls
+
+
+def loopback_only(command: list[str]) -> list[str] | None:
+    """``command`` inside a new network namespace with only the loopback (``unshare -n``).
+
+    Ray's own servers listen on every interface (Ray has no option to bind
+    them to 127.0.0.1), so the test keeps them on a network of one machine.
+    """
+    unshare, ip = shutil.which("unshare"), shutil.which("ip")
+    if unshare is None or ip is None:
+        return None
+    probe = subprocess.run([unshare, "-n", ip, "link", "set", "lo", "up"], capture_output=True)
+    if probe.returncode != 0:
+        return None
+    return [unshare, "-n", "sh", "-c", f'{ip} link set lo up && exec "$0" "$@"', *command]
+
+
+def worker_specs_of(cfg, env, policy, seed: int):
+    """The workers' specs of a free-play config, as the recipe builds them."""
+    return collection.worker_specs(
+        env, policy, env=cfg.env, workers=cfg.collector.workers,
+        threads=cfg.collector.worker_threads, seed=seed, device=CPU, model=cfg.model,
+        planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
