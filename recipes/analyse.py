@@ -11,7 +11,7 @@ Writes ``multistep_error.json`` (per checkpoint: the cumulative error per
 part, the per-step curves, the no-change baseline and the one-step
 held-out state error), ``multistep_error.md`` and ``multistep_error.png``
 (the cumulative error over the horizon, a line per checkpoint, a panel per
-part) into ``output_dir``. The config is ``configs.AnalyseConfig``.
+part) into ``output_dir``. The config is ``schema.AnalyseConfig``.
 
     python recipes/analyse.py checkpoints=[runs/cee_us/gnn,runs/cee_us/mlp] labels=[GNN,MLP]
     python recipes/analyse.py checkpoints=[pretrained:playground] budget=smoke
@@ -30,11 +30,12 @@ import json
 import time
 from pathlib import Path
 
-import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import analysis as schema
+from schemas import common
 
 from ceeus_torchrl.analysis.plots import plot_multistep_error
 from ceeus_torchrl.errors import ConfigError
@@ -50,7 +51,7 @@ from ceeus_torchrl.tasks import get_task
 
 import utils
 
-configs.register_analyse()
+schema.register_analyse()
 
 
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="analyse")
@@ -71,7 +72,7 @@ def model_env(model: torch.nn.Module) -> str | None:
 
 
 def analyse(raw: DictConfig, out_dir: Path) -> None:
-    cfg: configs.AnalyseConfig = configs.load(raw)  # exits naming the key of a bad value
+    cfg: schema.AnalyseConfig = common.load(raw)  # exits naming the key of a bad value
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)

@@ -13,7 +13,7 @@ whose ETA counts the training time growing with the data. Checkpoints are
 atomic. The first Ctrl-C (or SIGTERM) stops after the current env step and
 saves everything but the unfinished episodes; a stopped run resumes exactly
 where it stopped, and a finished one can be extended. The config is
-``configs.FreePlayConfig`` with the paper's values from the library
+``schema.FreePlayConfig`` with the paper's values from the library
 (``--cfg job`` prints it as composed; ``config.yaml`` holds it as run, the
 planner after ``planner.profile``).
 
@@ -37,12 +37,13 @@ import logging
 import sys
 from pathlib import Path
 
-import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
+from schemas import common
+from schemas import free_play as schema
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ceeus_torchrl import collection, runs, video
@@ -54,7 +55,7 @@ from ceeus_torchrl.errors import ConfigError
 import utils
 
 # The schema and the env / model options, generated from the library's registries.
-configs.register_free_play()
+schema.register_free_play()
 log = logging.getLogger("cee_us")
 
 
@@ -84,7 +85,7 @@ def latest_run_dir(raw: DictConfig, run_dir: Path, overrides: list[str]) -> tupl
             f"{which} run with a checkpoint")
     utils.remove_if_empty(run_dir)
     return found, [o for o in overrides
-                   if not configs.named_keys([o]) & {"env", "model", "intrinsic_reward"}]
+                   if not common.named_keys([o]) & {"env", "model", "intrinsic_reward"}]
 
 
 def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
@@ -101,7 +102,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
             )
         resume_state = runs.read_resume_state(resume)
         # The run's own saved config (its planner as resolved when it started).
-        cfg = utils.resumed_config(raw, resume_state["config"], overrides)
+        cfg = schema.resumed_config(raw, resume_state["config"], overrides)
         done = resume_state["iteration"] + bool((resume_state.get("partial") or {}).get("rounds"))
         if cfg.env.iterations < done:
             raise ConfigError(
@@ -113,7 +114,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         # Checked (exits naming the key of a bad value), its planner resolved once for
         # planner.profile: config.yaml, the hparams and the resume state hold the planner
         # that runs (--cfg job prints the config as composed, before this resolution).
-        cfg = utils.new_run_config(raw, overrides)
+        cfg = schema.new_run_config(raw, overrides)
         restarted = (run_dir / "config.yaml").is_file()  # killed before its first checkpoint
     if cfg.video:
         video.require_rendering("video=true")
@@ -139,7 +140,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
             raise SystemExit(stop.exit_status) from None
 
 
-def run(cfg: configs.FreePlayConfig, run_dir: Path, resume: Path | None, resume_state: dict | None,
+def run(cfg: schema.FreePlayConfig, run_dir: Path, resume: Path | None, resume_state: dict | None,
         device: torch.device, stop: runs.StopSignals) -> None:
     utils.seed_everything(cfg.seed)
     with stop.immediate():  # a stop during set-up has nothing to save

@@ -12,7 +12,7 @@ which reads every checkpoint once. Each finished episode is appended to
 ± standard error across seeds; then the runs' free-play interaction
 metrics), ``success_curves.png`` (success against free-play iteration, a
 line per method) and ``interaction_metrics.png``. The config is
-``configs.EvaluateConfig``.
+``schema.EvaluateConfig``.
 
     python recipes/evaluate.py runs=[runs/cee_us/a,runs/cee_us/b] tasks=[push,push:6]
     python recipes/evaluate.py runs=[RUN] tasks=[stack:2,stack:3] iterations=[100,300] episodes=20
@@ -33,11 +33,12 @@ import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import common
+from schemas import evaluate as schema
 from tqdm import tqdm
 
 from ceeus_torchrl import collection, evaluation
@@ -45,10 +46,10 @@ from ceeus_torchrl.errors import ConfigError
 
 import utils
 
-configs.register_evaluate()
+schema.register_evaluate()
 
 
-def play(episodes: Sequence[evaluation.Episode], cfg: configs.EvaluateConfig,
+def play(episodes: Sequence[evaluation.Episode], cfg: schema.EvaluateConfig,
          on_step=None) -> Iterator[dict]:
     """Each episode's result row, as it finishes: in this process (``on_step(env, td)``
     after every env step) or on Ray actors."""
@@ -87,7 +88,7 @@ def main(raw: DictConfig) -> None:
 
 
 def evaluate(raw: DictConfig, out_dir: Path) -> None:
-    cfg: configs.EvaluateConfig = configs.load(raw)  # exits naming the key of a bad value
+    cfg: schema.EvaluateConfig = common.load(raw)  # exits naming the key of a bad value
     torch.set_num_threads(cfg.worker_threads)
 
     # What to play: runs -> checkpoints x tasks x episodes, all checked before any plays.

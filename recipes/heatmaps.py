@@ -7,7 +7,7 @@ objects where the env's reset state with ``seed`` has them
 (recorded in them). Writes one PNG per checkpoint, ``heatmaps_panel.png``
 (all of them side by side, one colour scale) and ``heatmaps.json`` (each
 grid's min, max, mean and settings) into ``output_dir``. The config is
-``configs.HeatmapConfig``.
+``schema.HeatmapConfig``.
 
     python recipes/heatmaps.py checkpoints=[pretrained:playground]
     python recipes/heatmaps.py checkpoints=[runs/cee_us/x] iterations=[1,25,100]
@@ -28,11 +28,12 @@ import re
 from pathlib import Path
 from typing import Any
 
-import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import analysis as schema
+from schemas import common
 
 from ceeus_torchrl.analysis import heatmap_figures, heatmaps
 from ceeus_torchrl.envs import object_kwargs
@@ -41,7 +42,7 @@ from ceeus_torchrl.models import checkpoint_path, load_world_model
 
 import utils
 
-configs.register_heatmaps()
+schema.register_heatmaps()
 
 
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="heatmaps")
@@ -73,7 +74,7 @@ def checkpoint_files(spec: str, iterations: list[int] | None) -> list[tuple[Path
     return [(checkpoint_path(spec), spec)]  # CheckpointError naming spec when missing
 
 
-def env_kwargs(env: str, cfg: configs.HeatmapConfig) -> dict[str, Any]:
+def env_kwargs(env: str, cfg: schema.HeatmapConfig) -> dict[str, Any]:
     """The env's object arguments: ``num_objects``, else the first run's own, else the default."""
     if cfg.num_objects is not None:
         return object_kwargs(env, "free_play", cfg.num_objects)
@@ -89,7 +90,7 @@ def env_kwargs(env: str, cfg: configs.HeatmapConfig) -> dict[str, Any]:
 
 
 def draw(raw: DictConfig, out_dir: Path) -> None:
-    cfg: configs.HeatmapConfig = configs.load(raw)  # exits naming the key of a bad value
+    cfg: schema.HeatmapConfig = common.load(raw)  # exits naming the key of a bad value
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     device = utils.resolve_device(cfg.device)

@@ -41,12 +41,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import configs
 import hydra
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import common
+from schemas import offline_rl as schema
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
 from tqdm import tqdm
@@ -70,7 +71,7 @@ from ceeus_torchrl.tasks import get_task
 
 import utils
 
-configs.register_offline_rl()
+schema.register_offline_rl()
 log = logging.getLogger("cee_us")
 
 CHECKPOINT_FORMAT = "ceeus_torchrl/offline_rl_resume/1"
@@ -83,10 +84,10 @@ SETTINGS_KEPT_ON_RESUME = ("device", "num_threads", "logger", "wandb", "output_d
 def main(raw: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     with utils.one_line_errors(run_dir), runs.StopSignals() as stop:
-        offline_rl(configs.load(raw), run_dir, stop)
+        offline_rl(common.load(raw), run_dir, stop)
 
 
-def offline_rl(cfg: configs.OfflineRLConfig, run_dir: Path, stop: runs.StopSignals) -> None:
+def offline_rl(cfg: schema.OfflineRLConfig, run_dir: Path, stop: runs.StopSignals) -> None:
     # ------------------------------------------------------------ the datasets
     datasets = [load_dataset(Path(d), cfg.env) for d in cfg.datasets]
     if len({json.dumps(d["env_kwargs"], sort_keys=True) for d in datasets}) > 1:
@@ -153,7 +154,7 @@ def dataset_labels(datasets: list[dict[str, Any]]) -> list[str]:
     return labels
 
 
-def check_resumable(cfg: configs.OfflineRLConfig, run_dir: Path) -> None:
+def check_resumable(cfg: schema.OfflineRLConfig, run_dir: Path) -> None:
     """A run directory continues only the same settings (devices and loggers aside)."""
     saved_file = run_dir / "config.yaml"
     if not saved_file.is_file():
@@ -190,7 +191,7 @@ def write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def train_and_test(cfg: configs.OfflineRLConfig, task_name: str, dataset: dict[str, Any], size: int,
+def train_and_test(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[str, Any], size: int,
                    device: torch.device, run_dir: Path, stop: runs.StopSignals) -> dict[str, Any]:
     """Train CQL for one task on one dataset (or resume, or read the finished result)."""
     out = run_dir / task_name / safe_name(dataset["label"])
@@ -338,7 +339,7 @@ def load_checkpoint(path: Path, trainer: CQLTrainer) -> dict[str, Any]:
     return saved
 
 
-def write_table(results: list[dict[str, Any]], cfg: configs.OfflineRLConfig, run_dir: Path) -> None:
+def write_table(results: list[dict[str, Any]], cfg: schema.OfflineRLConfig, run_dir: Path) -> None:
     """``results.json`` and ``results.md``: test success per task (rows) and dataset (columns)."""
     labels = list(dict.fromkeys(r["dataset"] for r in results))
     summary = [{k: v for k, v in r.items() if k != "history"} for r in results]

@@ -10,7 +10,7 @@ drawn as their mean with the seeds' min-max range shaded (``spread=std``:
 ±1 std). Writes ``free_play.png`` (interaction metrics, losses, the
 held-out state error where logged, time per part) and ``free_play.json``
 (which run went into which method, and from which source) into
-``output_dir``. The config is ``configs.PlotsConfig``.
+``output_dir``. The config is ``schema.PlotsConfig``.
 
     python recipes/plots.py runs=[runs/cee_us/a,runs/cee_us/b]
     python recipes/plots.py runs=[runs/cee_us/a,runs/cee_us/b] spread=std output_dir=runs/plots/x
@@ -29,11 +29,13 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import configs
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import analysis as schema
+from schemas import common
+from schemas import free_play as free_play_schema
 
 from ceeus_torchrl.analysis.plots import plot_free_play
 from ceeus_torchrl.errors import ConfigError
@@ -41,7 +43,7 @@ from ceeus_torchrl.runs import find_resume_state, method_name
 
 import utils
 
-configs.register_plots()
+schema.register_plots()
 
 
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="plots")
@@ -88,14 +90,14 @@ def run_method(run_dir: Path) -> tuple[tuple, str]:
     saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=False)
     env, model = saved["env"]["name"], saved["model"]["name"]
     policy = saved.get("policy", "icem")
-    saved = configs.saved_free_play_config(saved)  # older runs name no intrinsic reward
+    saved = free_play_schema.saved_free_play_config(saved)  # older runs name no intrinsic reward
     reward = saved["intrinsic_reward"]
     key = (env, model, policy, json.dumps(reward, sort_keys=True))
     return key, method_name(policy, model, reward["name"])
 
 
 def plots(raw: DictConfig, out_dir: Path) -> None:
-    cfg: configs.PlotsConfig = configs.load(raw)  # exits naming the key of a bad value
+    cfg: schema.PlotsConfig = common.load(raw)  # exits naming the key of a bad value
     groups: dict[tuple, list[tuple[Path, list[dict], str]]] = defaultdict(list)
     names: dict[tuple, str] = {}
     for spec in cfg.runs:

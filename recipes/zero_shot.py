@@ -4,7 +4,7 @@ The frozen free-play ensemble and the iCEM planner solve a task from its reward
 function alone, with the planner settings of the paper's Table S4, for object
 counts that free play never saw. Prints a success-rate table and writes it as
 JSON and Markdown into the output directory. The config is
-``configs.ZeroShotConfig``; each ``task=`` option holds the task's values
+``schema.ZeroShotConfig``; each ``task=`` option holds the task's values
 from the library's registry (``--cfg job`` prints them).
 
     python recipes/zero_shot.py env=construction task=stack checkpoint=RUN_DIR
@@ -25,10 +25,11 @@ import dataclasses
 import json
 from pathlib import Path
 
-import configs
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from schemas import common
+from schemas import zero_shot as schema
 from tqdm import tqdm
 
 from ceeus_torchrl import evaluation, video
@@ -39,7 +40,7 @@ from ceeus_torchrl.tasks import get_task
 import utils
 
 # The schema and one task option per registered task, generated from the library.
-configs.register_zero_shot()
+schema.register_zero_shot()
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
@@ -50,11 +51,11 @@ def main(raw: DictConfig) -> None:
 
 
 def zero_shot(raw: DictConfig, out_dir: Path) -> None:
-    cfg: configs.ZeroShotConfig = configs.load(raw)  # exits naming the key of a bad value
+    cfg: schema.ZeroShotConfig = common.load(raw)  # exits naming the key of a bad value
     task = get_task(cfg.env, cfg.task.name)
     # The planner after planner.profile, resolved once, so config.yaml holds what runs
     # (--cfg job prints the config as composed, before this resolution).
-    cfg = configs.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
+    cfg = common.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
     if cfg.video:
         video.require_rendering("video=true")
     device = utils.resolve_device(cfg.device)

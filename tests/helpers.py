@@ -2,7 +2,7 @@
 interpreter, or a recipe in this process), the recipes' configs, and the checks of an
 exact resume. Importable as ``helpers`` from every test (``tests/conftest.py`` makes
 ``tests/`` importable); ``recipes/`` is put on the path here, once, for the recipes'
-own modules (``configs``, ``cee_us``), which are scripts, not a package."""
+own modules (``schemas``, ``utils``, ``cee_us``), which are scripts, not a package."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ RECIPES = ROOT / "recipes"
 if str(RECIPES) not in sys.path:
     sys.path.insert(0, str(RECIPES))
 
-import configs  # noqa: E402  (the recipes' schemas)
+from schemas import analysis, common, evaluate, offline_rl, zero_shot  # noqa: E402
+from schemas import free_play as free_play_schema  # noqa: E402
 
 from ceeus_torchrl import collection, runs  # noqa: E402
 
@@ -45,10 +46,10 @@ def run_recipe(script: str, *overrides: str, check: bool = True, timeout: float 
     return proc
 
 
-REGISTER = {"cee_us": configs.register_free_play, "zero_shot": configs.register_zero_shot,
-             "evaluate": configs.register_evaluate, "heatmaps": configs.register_heatmaps,
-             "analyse": configs.register_analyse, "plots": configs.register_plots,
-             "offline_rl": configs.register_offline_rl}
+REGISTER = {"cee_us": free_play_schema.register_free_play, "zero_shot": zero_shot.register_zero_shot,
+             "evaluate": evaluate.register_evaluate, "heatmaps": analysis.register_heatmaps,
+             "analyse": analysis.register_analyse, "plots": analysis.register_plots,
+             "offline_rl": offline_rl.register_offline_rl}
 ANALYSIS_RECIPES = ("heatmaps", "analyse", "plots")  # their configs are in config/analysis/
 
 
@@ -70,7 +71,7 @@ def compose_recipe(recipe: str, *overrides: str):
 
 
 def load_config(recipe: str, *overrides: str):
-    return configs.load(compose_recipe(recipe, *overrides))
+    return common.load(compose_recipe(recipe, *overrides))
 
 
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:

@@ -20,8 +20,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
-import configs  # noqa: E402  (the free-play recipe's schema)
 from helpers import load_config, loopback_only, worker_specs_of  # noqa: E402
+from schemas import free_play as free_play_schema  # noqa: E402  (the recipes' schemas)
 
 from ceeus_torchrl import builders, collection, runs  # noqa: E402
 from ceeus_torchrl.metrics import heldout_episodes, interaction_metrics  # noqa: E402
@@ -33,11 +33,11 @@ TINY = ("env=playground", "budget=smoke", "env.episode_length=4", "model.hidden=
         "intrinsic_reward.space=normalized")
 
 
-def _cfg(*overrides: str) -> configs.FreePlayConfig:
+def _cfg(*overrides: str) -> free_play_schema.FreePlayConfig:
     return load_config("cee_us", *TINY, *overrides)
 
 
-def _parts(cfg: configs.FreePlayConfig, num_envs: int):
+def _parts(cfg: free_play_schema.FreePlayConfig, num_envs: int):
     """The recipe's env, model, reward, planner and policy (as ``cee_us.py`` builds them)."""
     torch.manual_seed(cfg.seed)
     env = collection.make_collection_env(cfg.env.name, device=CPU, seed=cfg.seed, num_envs=num_envs,

@@ -253,14 +253,14 @@ def playground_data(tmp_path_factory) -> tuple[Path, Path]:
 
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     """``offline_rl.py`` in this process, as its command line runs it; the exit status (None: 0)."""
-    import configs
     import offline_rl
     from helpers import compose_recipe  # other recipes' groups out of the ConfigStore
+    from schemas import common
 
     cfg = compose_recipe("offline_rl", *overrides, f"output_dir={run_dir}")
     try:
         with runs.StopSignals() as stop:
-            offline_rl.offline_rl(configs.load(cfg), run_dir, stop)
+            offline_rl.offline_rl(common.load(cfg), run_dir, stop)
     except SystemExit as exit_:
         if not isinstance(exit_.code, int):
             raise

@@ -14,7 +14,8 @@ from ceeus_torchrl.models import training_preset
 from ceeus_torchrl.tasks import get_task, task_names
 
 # isort: split
-import configs
+from schemas import common  # the recipes' schemas
+from schemas import free_play as free_play_schema
 
 from ceeus_torchrl import builders, runs
 from ceeus_torchrl.errors import ConfigError
@@ -188,7 +189,7 @@ def test_zero_shot_forms_default_to_the_published_ones():
 # ------------------------------------------------------- planner.profile
 def _resolved(recipe: str, task, *overrides: str):
     cfg = load_config(recipe, *overrides)
-    return configs.resolve_planner(cfg, task, overrides).planner
+    return common.resolve_planner(cfg, task, overrides).planner
 
 
 def test_default_profile_holds_the_tasks_original_values():
@@ -348,35 +349,35 @@ def test_zero_shot_accepts_the_readme_options():
 # ------------------------------------------------------------------ resume
 def _new_run(*overrides: str):
     """The config a new free-play run saves, as ``cee_us.py`` gets it."""
-    return utils.new_run_config(compose_recipe("cee_us", *overrides), overrides)
+    return free_play_schema.new_run_config(compose_recipe("cee_us", *overrides), overrides)
 
 
 def _resume(saved, *overrides: str):
-    return utils.resumed_config(compose_recipe("cee_us", *overrides), dataclasses.asdict(saved),
+    return free_play_schema.resumed_config(compose_recipe("cee_us", *overrides), dataclasses.asdict(saved),
                                 overrides)
 
 
 def test_resumed_config_keeps_the_runs_settings():
     saved = dataclasses.asdict(_new_run("env=playground", "budget=smoke", "seed=4"))
     # The command line names only output_dir (and a resumable key): the run's own settings return.
-    cfg = utils.resumed_config(compose_recipe("cee_us", "output_dir=x", "device=cpu"), saved,
+    cfg = free_play_schema.resumed_config(compose_recipe("cee_us", "output_dir=x", "device=cpu"), saved,
                                ["output_dir=x", "device=cpu"])
     resumed = dataclasses.asdict(cfg)
     assert (resumed["output_dir"], resumed["device"]) == ("x", "cpu")
     flat_resumed, flat_saved = runs.flat_config(resumed), runs.flat_config(saved)
     for key in flat_saved:
-        if not utils._resumable(key):
+        if not free_play_schema._resumable(key):
             assert flat_resumed[key] == flat_saved[key], key
     assert isinstance(cfg.env, PlaygroundSection)
     # Threads and the compiled training step may change on resume; the rest of model may not.
     overrides = ["model.train.num_threads=2", "model.train.compile=false"]
-    cfg = utils.resumed_config(compose_recipe("cee_us", *overrides), saved, overrides)
+    cfg = free_play_schema.resumed_config(compose_recipe("cee_us", *overrides), saved, overrides)
     assert (cfg.model.train.num_threads, cfg.model.train.compile) == (2, False)
     assert cfg.model.train.epochs == saved["model"]["train"]["epochs"]
     with pytest.raises(ConfigError, match="model.train.lr"):
-        utils.resumed_config(compose_recipe("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
+        free_play_schema.resumed_config(compose_recipe("cee_us", "model.train.lr=0.5"), saved, ["model.train.lr=0.5"])
     with pytest.raises(ConfigError, match="seed.*planner.num_samples|planner.num_samples"):
-        utils.resumed_config(compose_recipe("cee_us", "seed=3", "planner.num_samples=8"), saved,
+        free_play_schema.resumed_config(compose_recipe("cee_us", "seed=3", "planner.num_samples=8"), saved,
                              ["seed=3", "planner.num_samples=8"])
 
 

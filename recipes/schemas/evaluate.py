@@ -1,0 +1,96 @@
+"""``evaluate.py``'s schema: :class:`EvaluateConfig` (runs x checkpoints x tasks)."""
+
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, OmegaConf
+
+from ceeus_torchrl.planners import ICEMConfig
+from ceeus_torchrl.planners.icem import MATMUL_DTYPES
+from ceeus_torchrl.sections import (
+    RaySection,
+    at_least,
+    one_of,
+    require,
+)
+from ceeus_torchrl.tasks.base import ENVS
+from schemas.common import optional_fields
+
+EvalPlannerSection = dataclasses.make_dataclass(
+    "EvalPlannerSection",
+    [*optional_fields(ICEMConfig),
+     ("compile", bool, field(default=True)), ("matmul_dtype", str, field(default="float32"))],
+    namespace={"__doc__": (
+        "``evaluate.py``'s planner: each task's own values (the original configs, Table S4 "
+        "with ``profile=paper``); a field set here overrides it in every task.")},
+)
+
+
+@dataclass
+class EvaluateConfig:
+    """``evaluate.py``: free-play runs x checkpoints x tasks, to Tables S5/S6 and Fig. S10.
+
+    ``runs``: free-play run directories (or checkpoint files, ``pretrained:NAME``);
+    runs of one method (same policy and model) with different seeds are
+    its seeds. ``tasks``: task names of the runs' env, each optionally with
+    an object count (``push:6``; default: the task's own). ``iterations``:
+    the free-play iterations whose checkpoints are evaluated (``None``: all
+    of them). ``seed``: episode ``e`` uses seed ``seed + e`` (``None``: each
+    task's evaluation seed). ``forms``: ``published`` (the reward and
+    success forms behind the paper's numbers) or ``paper`` (its text).
+    ``workers``: parallel episode players; 1 (the default) plays in this
+    process, more run as Ray actors on ``ray.address`` (a local cluster by
+    default), each with ``worker_threads`` torch threads. Not the default
+    because Ray's own servers listen on every network interface.
+    """
+
+    runs: list[str] = MISSING
+    tasks: list[str] = MISSING
+    env: str | None = None  # the runs' env; needed when runs hold only ground_truth, do_nothing
+    iterations: list[int] | None = None
+    episodes: int = 100
+    episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)
+    seed: int | None = None
+    forms: str = "published"
+    planner: Any = field(default_factory=EvalPlannerSection)
+    workers: int = 1
+    worker_threads: int = 1
+    device: str = "cpu"
+    ray: RaySection = field(default_factory=RaySection)
+    output_dir: str = "runs/evaluate/${now:%Y%m%d-%H%M%S}"
+
+    def __post_init__(self) -> None:
+        require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play runs")
+        require(self, len(self.tasks) > 0, "tasks", "a non-empty list such as [push, push:6]")
+        at_least(self, 1, "episodes", "worker_threads")
+        one_of(self, "forms", ("published", "paper"))
+        require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+                 "device", "'cpu', 'cuda' or 'cuda:N'")
+        if self.seed is not None:
+            at_least(self, 0, "seed")
+        if self.episode_length is not None:
+            at_least(self, 1, "episode_length")
+        at_least(self, 1, "workers")
+        one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
+        if self.env is not None:
+            one_of(self, "env", ENVS)
+
+    @property
+    def planner_settings(self) -> dict[str, Any]:
+        """The :class:`ICEMConfig` fields set on the command line (``profile`` included)."""
+        return {f.name: getattr(self.planner, f.name) for f in dataclasses.fields(ICEMConfig)
+                if getattr(self.planner, f.name) is not None}
+
+
+def register_evaluate() -> None:
+    """Store ``evaluate.py``'s schema."""
+    ConfigStore.instance().store(name="evaluate_schema", node=OmegaConf.structured(EvaluateConfig))
+
+
+# ------------------------------------------------------------- heatmaps
