@@ -3,7 +3,7 @@ reward, planner, collector and Ray.
 
 Each section is a dataclass that checks itself when built (one ``ValueError``
 naming the field, in :class:`~ceeus_torchrl.planners.ICEMConfig`'s format);
-the recipes' schemas (``recipes/configs.py``) compose them into their configs,
+the recipes' schemas (``recipes/schemas/``) compose them into their configs,
 and :mod:`ceeus_torchrl.builders` turns them into the library's objects.
 """
 

@@ -37,6 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 from schemas import analysis as schema
 from schemas import common
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.analysis.plots import plot_multistep_error
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.metrics import (
@@ -49,15 +50,13 @@ from ceeus_torchrl.models import checkpoint_path, load_world_model
 from ceeus_torchrl.models.presets import ENV_DIMS
 from ceeus_torchrl.tasks import get_task
 
-import utils
-
 schema.register_analyse()
 
 
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="analyse")
 def main(raw: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+    with runs.one_line_errors(out_dir):  # and an output_dir left empty is removed
         analyse(raw, out_dir)
 
 
@@ -75,7 +74,7 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
     cfg: schema.AnalyseConfig = common.load(raw)  # exits naming the key of a bad value
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    device = utils.resolve_device(cfg.device)
+    device = runs.resolve_device(cfg.device)
 
     # The models, all of one env, checked before anything is computed.
     models, envs = [], {}

@@ -52,8 +52,6 @@ from ceeus_torchrl.analysis.plots import plot_free_play
 from ceeus_torchrl.envs import make_env
 from ceeus_torchrl.errors import ConfigError
 
-import utils
-
 # The schema and the env / model options, generated from the library's registries.
 schema.register_free_play()
 log = logging.getLogger("cee_us")
@@ -65,7 +63,7 @@ def main(raw: DictConfig) -> None:
     # Hydra has created it; it is removed again if the run fails before writing to it.
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     overrides = list(HydraConfig.get().overrides.task)  # this command line's key=value list
-    with utils.one_line_errors(run_dir), runs.StopSignals() as stop:
+    with runs.one_line_errors(run_dir), runs.StopSignals() as stop:
         free_play(raw, run_dir, overrides, stop)
 
 
@@ -77,13 +75,13 @@ def latest_run_dir(raw: DictConfig, run_dir: Path, overrides: list[str]) -> tupl
         raise ConfigError("config value resume=latest is invalid with --multirun: "
                           "give each job's output_dir")
     reward = raw.intrinsic_reward.name
-    found = utils.latest_run(run_dir.parent, raw.env.name, raw.model.name, reward)
+    found = runs.latest_run(run_dir.parent, raw.env.name, raw.model.name, reward)
     if found is None:
         which = "" if reward == "disagreement" else f" intrinsic_reward={reward}"
         raise ConfigError(
             f"resume=latest: {run_dir.parent} holds no {raw.env.name} {raw.model.name}"
             f"{which} run with a checkpoint")
-    utils.remove_if_empty(run_dir)
+    runs.remove_if_empty(run_dir)
     return found, [o for o in overrides
                    if not common.named_keys([o]) & {"env", "model", "intrinsic_reward"}]
 
@@ -122,12 +120,12 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
         collection.require_ray()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    device = utils.resolve_device(cfg.device)
+    device = runs.resolve_device(cfg.device)
 
     # Valid: only now does the run write to disk.
     run_dir.mkdir(parents=True, exist_ok=True)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its storage notices are not ours
-    with utils.log_file(run_dir / "cee_us.log"), logging_redirect_tqdm():
+    with runs.log_file(run_dir / "cee_us.log"), logging_redirect_tqdm():
         log.info("run directory: %s", run_dir)
         if restarted:
             log.warning("%s holds a run that stopped before its first checkpoint: "
@@ -142,7 +140,7 @@ def free_play(raw: DictConfig, run_dir: Path, overrides: list[str],
 
 def run(cfg: schema.FreePlayConfig, run_dir: Path, resume: Path | None, resume_state: dict | None,
         device: torch.device, stop: runs.StopSignals) -> None:
-    utils.seed_everything(cfg.seed)
+    runs.seed_everything(cfg.seed)
     with stop.immediate():  # a stop during set-up has nothing to save
         play = runs.FreePlay(cfg, run_dir, device, stop)
         if resume_state is not None:

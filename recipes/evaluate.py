@@ -43,8 +43,7 @@ from tqdm import tqdm
 
 from ceeus_torchrl import collection, evaluation
 from ceeus_torchrl.errors import ConfigError
-
-import utils
+from ceeus_torchrl.runs import one_line_errors
 
 schema.register_evaluate()
 
@@ -83,7 +82,7 @@ def play(episodes: Sequence[evaluation.Episode], cfg: schema.EvaluateConfig,
 @hydra.main(version_base="1.3", config_path="config", config_name="evaluate")
 def main(raw: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+    with one_line_errors(out_dir):  # and an output_dir left empty is removed
         evaluate(raw, out_dir)
 
 

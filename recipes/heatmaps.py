@@ -35,12 +35,11 @@ from omegaconf import DictConfig, OmegaConf
 from schemas import analysis as schema
 from schemas import common
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.analysis import heatmap_figures, heatmaps
 from ceeus_torchrl.envs import object_kwargs
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path, load_world_model
-
-import utils
 
 schema.register_heatmaps()
 
@@ -48,7 +47,7 @@ schema.register_heatmaps()
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="heatmaps")
 def main(raw: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+    with runs.one_line_errors(out_dir):  # and an output_dir left empty is removed
         draw(raw, out_dir)
 
 
@@ -93,7 +92,7 @@ def draw(raw: DictConfig, out_dir: Path) -> None:
     cfg: schema.HeatmapConfig = common.load(raw)  # exits naming the key of a bad value
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    device = utils.resolve_device(cfg.device)
+    device = runs.resolve_device(cfg.device)
 
     # Every checkpoint loaded and checked (one env) before anything is drawn.
     try:

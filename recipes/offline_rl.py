@@ -69,8 +69,6 @@ from ceeus_torchrl.offline.evaluation import episode_seeds, evaluate_policy
 from ceeus_torchrl.sections import EnvSection
 from ceeus_torchrl.tasks import get_task
 
-import utils
-
 schema.register_offline_rl()
 log = logging.getLogger("cee_us")
 
@@ -83,7 +81,7 @@ SETTINGS_KEPT_ON_RESUME = ("device", "num_threads", "logger", "wandb", "output_d
 @hydra.main(version_base="1.3", config_path="config/offline", config_name="offline_rl")
 def main(raw: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(run_dir), runs.StopSignals() as stop:
+    with runs.one_line_errors(run_dir), runs.StopSignals() as stop:
         offline_rl(common.load(raw), run_dir, stop)
 
 
@@ -109,13 +107,13 @@ def offline_rl(cfg: schema.OfflineRLConfig, run_dir: Path, stop: runs.StopSignal
     check_same_data(run_dir, size, datasets)
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    device = utils.resolve_device(cfg.device)
+    device = runs.resolve_device(cfg.device)
 
     run_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     write_atomic(run_dir / "datasets.json", json.dumps(data_record(size, datasets), indent=1))
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    with utils.log_file(run_dir / "offline_rl.log"), logging_redirect_tqdm():
+    with runs.log_file(run_dir / "offline_rl.log"), logging_redirect_tqdm():
         log.info("offline RL in %s: %d transitions of each of %s", run_dir, size,
                  ", ".join(f"{d['label']} ({d['path']})" for d in datasets))
         results = []
@@ -203,7 +201,7 @@ def train_and_test(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[st
     task = get_task(cfg.env, task_name)
     relative = cfg.with_relative_positions
     steps, eval_every = cfg.resolved("steps"), cfg.resolved("eval_every")
-    utils.seed_everything(cfg.seed)
+    runs.seed_everything(cfg.seed)
 
     # --------------------------------------------------- data, agent, real env
     # The real env (the task's episode length) also gives the goal sampler its set-up constants.

@@ -39,9 +39,7 @@ from schemas import free_play as free_play_schema
 
 from ceeus_torchrl.analysis.plots import plot_free_play
 from ceeus_torchrl.errors import ConfigError
-from ceeus_torchrl.runs import find_resume_state, method_name
-
-import utils
+from ceeus_torchrl.runs import find_resume_state, method_name, one_line_errors
 
 schema.register_plots()
 
@@ -49,7 +47,7 @@ schema.register_plots()
 @hydra.main(version_base="1.3", config_path="config/analysis", config_name="plots")
 def main(raw: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+    with one_line_errors(out_dir):  # and an output_dir left empty is removed
         plots(raw, out_dir)
 
 

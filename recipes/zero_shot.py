@@ -32,12 +32,10 @@ from schemas import common
 from schemas import zero_shot as schema
 from tqdm import tqdm
 
-from ceeus_torchrl import evaluation, video
+from ceeus_torchrl import evaluation, runs, video
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path
 from ceeus_torchrl.tasks import get_task
-
-import utils
 
 # The schema and one task option per registered task, generated from the library.
 schema.register_zero_shot()
@@ -46,7 +44,7 @@ schema.register_zero_shot()
 @hydra.main(version_base="1.3", config_path="config", config_name="zero_shot")
 def main(raw: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    with utils.one_line_errors(out_dir):  # and an output_dir left empty is removed
+    with runs.one_line_errors(out_dir):  # and an output_dir left empty is removed
         zero_shot(raw, out_dir)
 
 
@@ -58,8 +56,8 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     cfg = common.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
     if cfg.video:
         video.require_rendering("video=true")
-    device = utils.resolve_device(cfg.device)
-    utils.seed_everything(cfg.seed)
+    device = runs.resolve_device(cfg.device)
+    runs.seed_everything(cfg.seed)
 
     # The episodes: episode e has seed cfg.seed + e, as in evaluate.py.
     spec = cfg.task_spec()

@@ -37,8 +37,10 @@ SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per
 
 
 def run_recipe(script: str, *overrides: str, check: bool = True, timeout: float = 900,
-               cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    """``python recipes/<script> overrides...`` in a fresh interpreter, as a user runs it."""
+               cwd: Path = ROOT, threads: int | None = None) -> subprocess.CompletedProcess:
+    """``python recipes/<script> overrides...`` in a fresh interpreter, as a user runs it
+    (``threads``: adds ``num_threads=threads``; evaluate.py has ``worker_threads`` instead)."""
+    overrides = (*overrides, *([f"num_threads={threads}"] if threads else []))
     proc = subprocess.run([sys.executable, str(RECIPES / script), *overrides], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:

@@ -9,6 +9,14 @@ run as one object (collect a round, train, log, checkpoint, resume).
 
 from __future__ import annotations
 
+from ceeus_torchrl.runs.cli import (
+    latest_run,
+    log_file,
+    one_line_errors,
+    remove_if_empty,
+    resolve_device,
+    seed_everything,
+)
 from ceeus_torchrl.runs.free_play import FreePlay, Training
 from ceeus_torchrl.runs.methods import method_name
 from ceeus_torchrl.runs.metrics import rnd_metrics, train_metrics
@@ -55,16 +63,22 @@ __all__ = [
     "free_play_data",
     "hparams",
     "iteration_line",
+    "latest_run",
     "load_resume_state",
+    "log_file",
     "logger_state",
     "make_logger",
     "method_name",
+    "one_line_errors",
     "read_resume_state",
+    "remove_if_empty",
+    "resolve_device",
     "restore_rng_state",
     "rnd_metrics",
     "rng_snapshot",
     "save_checkpoint",
     "saved_logger_kind",
+    "seed_everything",
     "torch_threads",
     "train_metrics",
     "truncate_csv_logs",

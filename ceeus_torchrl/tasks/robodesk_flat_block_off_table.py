@@ -18,7 +18,7 @@ upright block moved:
 + 0.25 · clip(1 - ||ee - flat block||, 0, 1)``.
 
 Episode length 300 steps (12 s), the original's: a scripted controller that
-reads only the observation (tests/test_robodesk_tasks.py) needs 42-158 steps,
+reads only the observation (tests/unit/test_robodesk_tasks.py) needs 42-158 steps,
 71 in the median (it solves 92 of seeds 0-99: over to just behind the block,
 down, push it over the desk's front edge, and again when the fingers slip past
 it). Planner: the original's zero-shot controller, 64 samples, 5 elites,

@@ -16,7 +16,7 @@ Goal: every entity's position at reset (``[8, 3]``); unused by this task's
 reward and success, kept for a uniform ROBODESK task interface.
 
 Episode length 250 steps (10 s), the original's: a scripted controller that
-reads only the observation (tests/test_robodesk_tasks.py) needs 36-77 steps
+reads only the observation (tests/unit/test_robodesk_tasks.py) needs 36-77 steps
 (seeds 0-39: a detour that turns the wrist over, then down behind the
 handle's bar and pull). Planner: the original's zero-shot controller, 64
 samples, 5 elites, horizon 40 (docs/deviations.md D49).

@@ -15,7 +15,7 @@ pushed open, and an entity "stayed" while it is within 0.01 m of its
 position at reset (the goal).
 
 Episode length 250 steps (10 s), the original's: a scripted controller that
-reads only the observation (tests/test_robodesk_tasks.py) needs 52-91 steps
+reads only the observation (tests/unit/test_robodesk_tasks.py) needs 52-91 steps
 (seeds 0-39: to the handle's left side, then push it 0.35-0.55 m to the
 right). Planner: the original's zero-shot controller, 64 samples, 5 elites,
 horizon 40 (docs/deviations.md D49).

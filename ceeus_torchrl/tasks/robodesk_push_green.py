@@ -17,7 +17,7 @@ depth here equals it from the threshold on and gives a planner a slope
 towards it.
 
 Episode length 150 steps (6 s), the original's: a scripted controller that
-reads only the observation (tests/test_robodesk_tasks.py) needs 9-33 steps
+reads only the observation (tests/unit/test_robodesk_tasks.py) needs 9-33 steps
 (seeds 0-19: above the button, then down). Planner: the original's zero-shot
 controller, 64 samples, 5 elites, horizon 40 (docs/deviations.md D49).
 """

@@ -1,28 +1,20 @@
-"""Run-directory and command-line helpers shared by the recipes.
-
-The library pieces the recipes compose live in the package
-(:mod:`ceeus_torchrl.collection`, :mod:`ceeus_torchrl.runs`,
-:mod:`ceeus_torchrl.builders`); nothing of the library imports this file.
-"""
+"""What a command-line run needs around the library: one-line errors, a log file, the
+device, the seeds, and the newest run of a kind (``resume=latest``)."""
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
 from ceeus_torchrl.errors import ConfigError
-from ceeus_torchrl.runs import find_resume_state
-
-if TYPE_CHECKING:
-
-    pass
+from ceeus_torchrl.runs.state import find_resume_state
 
 
 def remove_if_empty(folder: Path) -> None:
@@ -55,8 +47,6 @@ def one_line_errors(run_dir: Path) -> Iterator[None]:
 @contextlib.contextmanager
 def log_file(path: Path) -> Iterator[None]:
     """Also write the recipe's log lines (logger ``cee_us``, INFO) to ``path``, as they happen."""
-    import logging
-
     handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%Y-%m-%d %H:%M:%S"))
     logger = logging.getLogger("cee_us")

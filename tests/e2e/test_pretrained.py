@@ -17,7 +17,7 @@ from ceeus_torchrl.models import (
     pretrained_names,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_pretrained_playground_loads_by_name():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -10,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import run_recipe as _run_recipe
 from tensordict import TensorDict
-from test_recipes import run_recipe  # with one torch thread
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -237,7 +238,11 @@ def test_evaluation_scores_the_last_step_and_replays_the_same_episodes():
 
 # ------------------------------------------------------------- the recipe
 
-ROOT = Path(__file__).resolve().parents[1]
+
+run_recipe = functools.partial(_run_recipe, threads=1)
+
+
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ("budget=smoke", "cql.hidden=16", "cql.layers=2", "cql.batch_size=32")
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -18,14 +19,12 @@ from helpers import (
 )
 from tensordict import TensorDict
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
 ENV = helpers.ENV
 
 
-def run_recipe(script: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    """The one subprocess runner (tests/helpers.py), with one torch thread."""
-    return helpers.run_recipe(script, *overrides, "num_threads=1", check=check)
+run_recipe = functools.partial(helpers.run_recipe, threads=1)
 
 
 def free_play(run_dir: Path, env: str, *extra: str) -> subprocess.CompletedProcess:

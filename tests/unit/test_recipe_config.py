@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import pytest
+import torch
 
 # helpers first: it puts recipes/ (the recipes' own modules) on the path.
 from helpers import compose_recipe, load_config
@@ -20,8 +21,6 @@ from schemas import free_play as free_play_schema
 from ceeus_torchrl import builders, runs
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.sections import PlaygroundSection
-
-import utils
 
 ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
@@ -120,12 +119,12 @@ def test_train_compile_reaches_the_trainer(value):
 def test_train_num_threads_applies_while_training():
     cfg = load_config("cee_us", "env=playground", "model.train.num_threads=2")
     assert cfg.model.train.num_threads == 2
-    before = utils.torch.get_num_threads()
+    before = torch.get_num_threads()
     with runs.torch_threads(cfg.model.train.num_threads):
-        assert utils.torch.get_num_threads() == 2
-    assert utils.torch.get_num_threads() == before
+        assert torch.get_num_threads() == 2
+    assert torch.get_num_threads() == before
     with runs.torch_threads(load_config("cee_us").model.train.num_threads):
-        assert utils.torch.get_num_threads() == before
+        assert torch.get_num_threads() == before
 
 
 def test_smoke_budget_shrinks_every_loop():

@@ -33,7 +33,7 @@ from ceeus_torchrl.models import (
 )
 from ceeus_torchrl.rewards import EnsembleDisagreementReward
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 
 

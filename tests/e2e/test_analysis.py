@@ -21,7 +21,7 @@ from ceeus_torchrl.metrics import (
 
 matplotlib.use("Agg")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class ShiftNet(nn.Module):

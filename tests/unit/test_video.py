@@ -16,7 +16,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 from ceeus_torchrl.envs import ConstructionEnv, PlaygroundEnv
 from ceeus_torchrl.envs._mujoco_base import CameraPose
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 from ceeus_torchrl import video  # noqa: E402
 
 needs_gl = pytest.mark.skipif(

@@ -22,7 +22,7 @@ from helpers import assert_same_run, final_state, run_in_process, sigint_on_call
 from ceeus_torchrl import runs
 from ceeus_torchrl.runs import free_play
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per_iteration=3",
          "num_threads=1")

@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "recipes"
 from helpers import load_config, loopback_only, worker_specs_of  # noqa: E402
 from schemas import free_play as free_play_schema  # noqa: E402  (the recipes' schemas)
@@ -234,7 +234,7 @@ def test_multisync_workers_plan_with_the_current_iterations_weights():
 
 _RAY_CHECK = f"""
 import sys
-sys.path.insert(0, {str(ROOT / "tests")!r})
+sys.path[:0] = [{str(ROOT / "tests")!r}, {str(ROOT / "tests" / "integration")!r}]
 import test_collection
 test_collection._check_scaled_out(test_collection._scaled_out_run("ray"))
 print("ray check passed")

@@ -136,7 +136,7 @@ def test_scene_assets_and_porting_fixes():
     xml = construction_scene_xml(2)
     assert f'file="{assets.robot_xml}"' in xml and f'file="{assets.shared_xml}"' in xml
     assert os.path.isabs(assets.robot_xml) and os.path.isabs(assets.meshdir)
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     assert not list(repo.glob("ceeus_torchrl/**/*.stl")) and not list(
         repo.glob("ceeus_torchrl/**/*.xml")
     )

@@ -29,7 +29,7 @@ from ceeus_torchrl.metrics import (
     robodesk_interaction_metrics,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # env, explorer, episode length, episodes, the interaction metric, the least it must reach
 # (random actions reach 0.17, 0.0 and 0.15 of these in the same episodes).

@@ -15,7 +15,7 @@ from helpers import ENV, run_recipe
 
 from ceeus_torchrl.tasks import get_task
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 from ceeus_torchrl import envs, evaluation  # noqa: E402
 
 # A tiny planner and short episodes: the mechanics, not the success rates.

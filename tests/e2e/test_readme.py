@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from helpers import load_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 LIBRARY = ROOT / "docs" / "library.md"
 MANUAL = ROOT / "docs" / "recipes.md"

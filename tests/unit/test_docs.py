@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCS = ROOT / "docs"
 SOURCES = sorted(p for folder in ("ceeus_torchrl", "recipes", "benchmarks", "tests")
                  for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml", ".sh"))
