@@ -70,13 +70,9 @@ def model_env(model: torch.nn.Module) -> str | None:
                  if all(d[k] == v for k, v in dims.items())), None)
 
 
-def analyse(raw: DictConfig, out_dir: Path) -> None:
-    cfg: schema.AnalyseConfig = common.load(raw)  # exits naming the key of a bad value
-    if cfg.num_threads is not None:
-        torch.set_num_threads(cfg.num_threads)
-    device = runs.resolve_device(cfg.device)
-
-    # The models, all of one env, checked before anything is computed.
+def checked_models(cfg: schema.AnalyseConfig, device) -> tuple[list, str, dict]:
+    """The checkpoints' models, all of one env, checked before anything is computed; their
+    env, and the held-out env's arguments (CONSTRUCTION: the MLP's block count)."""
     models, envs = [], {}
     for spec in cfg.checkpoints:
         try:
@@ -100,6 +96,16 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
             f"held-out set has {task.num_objects}")
     if fixed and next(iter(fixed)) != task.num_objects:  # CONSTRUCTION: the MLP's block count
         env_kwargs["num_blocks"] = next(iter(fixed))
+    return models, env, env_kwargs
+
+
+def analyse(raw: DictConfig, out_dir: Path) -> None:
+    cfg: schema.AnalyseConfig = common.load(raw)  # exits naming the key of a bad value
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    device = runs.resolve_device(cfg.device)
+
+    models, env, env_kwargs = checked_models(cfg, device)
     labels = cfg.labels or [f"{'MLP' if 'MLP' in m.config.get('class', '') else 'GNN'}: {spec}"
                             for spec, _, m in models]
     if len(set(labels)) != len(labels):

@@ -86,11 +86,8 @@ def main(raw: DictConfig) -> None:
         evaluate(raw, out_dir)
 
 
-def evaluate(raw: DictConfig, out_dir: Path) -> None:
-    cfg: schema.EvaluateConfig = common.load(raw)  # exits naming the key of a bad value
-    torch.set_num_threads(cfg.worker_threads)
-
-    # What to play: runs -> checkpoints x tasks x episodes, all checked before any plays.
+def episodes_to_play(cfg: schema.EvaluateConfig) -> tuple[list, list, list]:
+    """The runs, task specs and episodes of the evaluation, all checked before any plays."""
     try:
         runs = [evaluation.describe_run(r) for r in cfg.runs]
         # ground_truth and do_nothing take the env of the other runs or env=.
@@ -113,6 +110,30 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
         raise ConfigError("config error: tasks: no run can play these object counts "
                                 "(the MLP baseline plays only its free-play count)")
 
+    return runs, specs, episodes
+
+
+def check_rows_fit(played: dict, episodes: list, results_file: Path) -> None:
+    """Refuse rows of the same episodes played with another length or other forms."""
+    # A task's own defaults may have changed since (its episode length, its published
+    # forms): the rows record what they played.
+    for e in episodes:
+        row = played.get(e.key)
+        if row is not None and (row.get("steps"), row.get("reward_form"), row.get("success_form")) \
+                != (e.steps, e.spec.reward_form, e.spec.success_form):
+            raise ConfigError(
+                f"config error: {results_file} holds {e.spec.task}:{e.spec.num_objects} episodes "
+                f"of {row.get('steps')} steps with the {row.get('reward_form')}/"
+                f"{row.get('success_form')} forms, not {e.steps} steps with "
+                f"{e.spec.reward_form}/{e.spec.success_form}; choose another output_dir")
+
+
+def evaluate(raw: DictConfig, out_dir: Path) -> None:
+    cfg: schema.EvaluateConfig = common.load(raw)  # exits naming the key of a bad value
+    torch.set_num_threads(cfg.worker_threads)
+
+    runs, specs, episodes = episodes_to_play(cfg)
+
     # Resume: the episodes already in episodes.jsonl, if played with these settings.
     settings = {"forms": cfg.forms, "planner": cfg.planner_settings, "seed": cfg.seed,
                 "episode_length": cfg.episode_length, "matmul_dtype": cfg.planner.matmul_dtype}
@@ -123,18 +144,8 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
         raise ConfigError(
             f"config error: {results_file} holds episodes played with other settings "
             "(forms, planner, seed, episode_length or matmul_dtype); choose another output_dir")
-    # A task's own defaults may have changed since (its episode length, its published
-    # forms): the rows record what they played.
     played = {r["key"]: r for r in done}
-    for e in episodes:
-        row = played.get(e.key)
-        if row is not None and (row.get("steps"), row.get("reward_form"), row.get("success_form")) \
-                != (e.steps, e.spec.reward_form, e.spec.success_form):
-            raise ConfigError(
-                f"config error: {results_file} holds {e.spec.task}:{e.spec.num_objects} episodes "
-                f"of {row.get('steps')} steps with the {row.get('reward_form')}/"
-                f"{row.get('success_form')} forms, not {e.steps} steps with "
-                f"{e.spec.reward_form}/{e.spec.success_form}; choose another output_dir")
+    check_rows_fit(played, episodes, results_file)
     OmegaConf.save(OmegaConf.structured(cfg), out_dir / "config.yaml")
     finished = set(played)
     todo = [e for e in episodes if e.key not in finished]

@@ -199,23 +199,12 @@ def train_and_test(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[st
     stop.check()
     out.mkdir(parents=True, exist_ok=True)
     task = get_task(cfg.env, task_name)
-    relative = cfg.with_relative_positions
     steps, eval_every = cfg.resolved("steps"), cfg.resolved("eval_every")
     runs.seed_everything(cfg.seed)
 
     # --------------------------------------------------- data, agent, real env
-    # The real env (the task's episode length) also gives the goal sampler its set-up constants.
-    base = ENV_CLASSES[cfg.env](task=task, device=device, **dataset["env_kwargs"])
-    length = base.max_episode_steps
-    data = goal_transitions(dataset["transitions"][:size], task, probe=base,
-                            relative_positions=relative, rng=np.random.default_rng(cfg.seed))
-    buffer = make_goal_buffer(data, task, strategy=cfg.her_strategy, replay_k=cfg.her.replay_k,
-                              batch_size=cfg.cql.batch_size)
-    loss = make_cql_loss(data[OBSERVATION].shape[-1], data[DESIRED_GOAL].shape[-1],
-                         data["action"].shape[-1], cfg.cql, device=device)
-    trainer = CQLTrainer(loss, cfg.cql)
-    actor = loss.actor_network
-    env = TransformedEnv(base, GoalObservation(task, relative))
+    data, buffer, trainer, env = agent_and_data(cfg, task, dataset, size, device)
+    actor, length = trainer.loss.actor_network, env.base_env.max_episode_steps
     selection = episode_seeds(cfg.eval_seed, cfg.resolved("eval_episodes"))
 
     # What a checkpoint holds besides the trainer: the losses summed since the last evaluation
@@ -244,23 +233,7 @@ def train_and_test(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[st
             bar.update()
             if state["step"] % eval_every == 0 or state["step"] == steps:
                 success = float(np.mean(evaluate_policy(env, actor, selection, length)))
-                record = {"step": state["step"], "success": success,
-                          **{k: float(v) / state["loss_steps"] for k, v in sums.items()}}
-                sums.clear()
-                state["loss_steps"] = 0
-                state["history"].append(record)
-                for key, value in record.items():
-                    if key != "step":
-                        logger.log_scalar(key if key == "success" else f"train/{key}", value,
-                                          step=state["step"])
-                if state["best"] is None or success > state["best"]["success"]:
-                    state["best"], state["stale"] = record, 0
-                    state["best_actor"] = {k: v.detach().cpu().clone()
-                                           for k, v in actor.state_dict().items()}
-                else:
-                    state["stale"] += 1
-                state["stopped_early"] = (cfg.patience is not None and state["stale"] >= cfg.patience
-                                          and state["step"] < steps)
+                select(state, success, actor, logger, patience=cfg.patience, steps=steps)
                 bar.set_postfix(success=f"{success:.2f}", best=f"{state['best']['success']:.2f}")
                 save_checkpoint(checkpoint, trainer, state, runs.logger_state(logger, cfg.logger))
             stop.check()
@@ -273,6 +246,50 @@ def train_and_test(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[st
     bar.close()
 
     # ------------------------------------------- the selected policy, tested
+    return test_selected(cfg, task_name, dataset, size, env, actor, state, data, out)
+
+
+def agent_and_data(cfg: schema.OfflineRLConfig, task, dataset: dict[str, Any], size: int,
+                   device: torch.device) -> tuple:
+    """The goal-relabelled transitions, their HER buffer, the CQL trainer and the real env
+    with goal observations (whose set-up constants the goal sampler also reads)."""
+    relative = cfg.with_relative_positions
+    base = ENV_CLASSES[cfg.env](task=task, device=device, **dataset["env_kwargs"])
+    data = goal_transitions(dataset["transitions"][:size], task, probe=base,
+                            relative_positions=relative, rng=np.random.default_rng(cfg.seed))
+    buffer = make_goal_buffer(data, task, strategy=cfg.her_strategy, replay_k=cfg.her.replay_k,
+                              batch_size=cfg.cql.batch_size)
+    loss = make_cql_loss(data[OBSERVATION].shape[-1], data[DESIRED_GOAL].shape[-1],
+                         data["action"].shape[-1], cfg.cql, device=device)
+    return data, buffer, CQLTrainer(loss, cfg.cql), TransformedEnv(base, GoalObservation(task, relative))
+
+
+def select(state: dict[str, Any], success: float, actor: torch.nn.Module, logger, *,
+           patience: int | None, steps: int) -> None:
+    """Record an evaluation: log it with the mean losses since the last one, keep the best
+    actor, and stop early after ``patience`` evaluations without improvement."""
+    sums = state["loss_sums"]
+    record = {"step": state["step"], "success": success,
+              **{k: float(v) / state["loss_steps"] for k, v in sums.items()}}
+    sums.clear()
+    state["loss_steps"] = 0
+    state["history"].append(record)
+    for key, value in record.items():
+        if key != "step":
+            logger.log_scalar(key if key == "success" else f"train/{key}", value, step=state["step"])
+    if state["best"] is None or success > state["best"]["success"]:
+        state["best"], state["stale"] = record, 0
+        state["best_actor"] = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()}
+    else:
+        state["stale"] += 1
+    state["stopped_early"] = (patience is not None and state["stale"] >= patience
+                              and state["step"] < steps)
+
+
+def test_selected(cfg: schema.OfflineRLConfig, task_name: str, dataset: dict[str, Any], size: int,
+                  env, actor: torch.nn.Module, state: dict[str, Any], data, out: Path) -> dict[str, Any]:
+    """The selected policy and random actions on the test episodes; the saved result."""
+    relative, length = cfg.with_relative_positions, env.base_env.max_episode_steps
     actor.load_state_dict(state["best_actor"])
     test = episode_seeds(cfg.eval_seed + TEST_SEED_OFFSET, cfg.resolved("test_episodes"))
     scores = evaluate_policy(env, actor, test, length)

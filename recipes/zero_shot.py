@@ -99,7 +99,13 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     if frames:
         video.save_video(frames, out_dir / cfg.task.name)  # MP4 where TorchRL can, else GIF
 
+    write_results(cfg, task, method, checkpoint, iteration, episodes, scores, out_dir)
+
+def write_results(cfg: schema.ZeroShotConfig, task, method: str, checkpoint: str,
+                  iteration: int | None, episodes: list, scores: list[float], out_dir: Path) -> None:
+    """``results.json`` (every score and seed) and ``results.md`` (the one-row table)."""
     mean, stderr = evaluation.mean_stderr(scores)
+    steps = episodes[0].steps
     result = {
         "env": cfg.env, "task": cfg.task.name, "num_objects": cfg.num_objects,
         "episode_length": steps, "reward_form": cfg.task.reward_form,

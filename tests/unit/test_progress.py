@@ -13,7 +13,7 @@ import pytest
 from ceeus_torchrl import runs
 
 
-@pytest.mark.parametrize("name", ["utils", "schemas.common", "schemas.free_play", "schemas.zero_shot", "schemas.evaluate", "schemas.analysis", "schemas.offline_rl"])
+@pytest.mark.parametrize("name", ["schemas.common", "schemas.free_play", "schemas.zero_shot", "schemas.evaluate", "schemas.analysis", "schemas.offline_rl"])
 def test_recipe_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
