@@ -154,3 +154,43 @@ def worker_specs_of(cfg, env, policy, seed: int):
         env, policy, env=cfg.env, workers=cfg.collector.workers,
         threads=cfg.collector.worker_threads, seed=seed, device=CPU, model=cfg.model,
         planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
+
+
+RECIPE_CONFIGS = {"cee_us": "cee_us", "zero_shot": "zero_shot", "evaluate": "evaluate",
+                  "offline_rl": "offline_rl", "heatmaps": "heatmaps", "analyse": "analyse",
+                  "plots": "plots"}
+
+
+def start_in_process(script: str, *overrides: str) -> str | int | None:
+    """Run ``recipes/<script>``'s ``main`` in this process as its command line would;
+    ``None`` on success, else the exit status or the one-line message it exits with.
+
+    The in-process twin of :func:`run_recipe` for the recipes' start-up checks: the
+    same composition, the same ``main`` (Hydra's decorator calls it with the composed
+    config), none of a fresh interpreter's 9 s of imports.
+    """
+    import importlib
+
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    name = Path(script).stem
+    register_recipe(name)
+    folder = RECIPES / "config" / ("analysis" if name in ANALYSIS_RECIPES
+                                   else "offline" if name == "offline_rl" else "")
+    with initialize_config_dir(str(folder), version_base="1.3"):
+        cfg = compose(RECIPE_CONFIGS[name], overrides=list(overrides), return_hydra_config=True)
+        # Hydra's job directory, created before the recipe runs (a failed start removes it).
+        output_dir = Path(cfg.output_dir)
+        output_dir.mkdir(parents=True, exist_ok=True)
+        with open_dict(cfg):
+            cfg.hydra.runtime.output_dir = str(output_dir)
+        HydraConfig.instance().set_config(cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        module = importlib.import_module(name)
+        try:
+            module.main(cfg)
+        except SystemExit as exit_:
+            return exit_.code
+    return None

@@ -153,24 +153,6 @@ def test_summary_is_mean_and_stderr_across_seeds():
     assert "0.000 ± 0.000 (2 × 1 ep., it. 9)" in evaluation.markdown_table(later)
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["tasks=[stack]"], "unknown playground task 'stack'; known: free_play, push"),
-    (["tasks=[push:x]"], "the object count after ':' must be a number"),
-    (["tasks=[push:99]"], "the object count must be in 1..8"),
-    (["tasks=[push]", "iterations=[7]"], "no checkpoint of iteration(s) [7]"),
-    (["tasks=[push]", "forms=mine"], "forms"),
-    (["tasks=[push]", "planner.init_std=0"], "init_std must be > 0"),
-])
-def test_bad_evaluation_settings_fail_in_one_line(runs: dict[str, Path], tmp_path: Path,
-                                                  overrides: list[str], message: str):
-    proc = recipe("evaluate.py", f"runs=[{runs['gnn0']}]", f"output_dir={tmp_path / 'ev'}",
-                  *overrides, check=False)
-    assert proc.returncode != 0
-    last = proc.stderr.strip().splitlines()[-1]
-    assert message in last, proc.stderr
-    assert not (tmp_path / "ev" / "episodes.jsonl").exists()
-
-
 def test_missing_run_is_named(tmp_path: Path):
     proc = recipe("evaluate.py", f"runs=[{tmp_path / 'nope'}]", "tasks=[push]",
                   f"output_dir={tmp_path / 'ev'}", check=False)
@@ -256,23 +238,6 @@ def test_an_agent_that_does_nothing_scores_the_start_states(tmp_path: Path):
         for _ in range(5):
             td = env.step(td.set("action", torch.zeros(2)))["next"]
         assert row["score"] == td["success"].item()
-
-
-@pytest.mark.parametrize("script, overrides, message", [
-    ("evaluate.py", ["runs=[ground_truth]", "tasks=[push]"], "name their env with env="),
-    ("evaluate.py", ["runs=[ground_truth]", "env=moon", "tasks=[push]"], "EvaluateConfig.env"),
-    ("zero_shot.py", ["task=push", "model=ground_truth", "checkpoint=pretrained:playground"],
-     "checkpoint must be unset with model=ground_truth"),
-    ("zero_shot.py", ["task=push"], "(checkpoint=RUN_DIR, a checkpoint file or pretrained:NAME) or model=ground_truth"),
-    ("zero_shot.py", ["task=push", "model=ground_truth", "planner.matmul_dtype=bfloat16"],
-     "float32 with model=ground_truth"),
-])
-def test_bad_simulator_settings_fail_in_one_line(tmp_path: Path, script: str,
-                                                 overrides: list[str], message: str):
-    proc = recipe(script, f"output_dir={tmp_path / 'out'}", *overrides, check=False)
-    assert proc.returncode != 0
-    assert message in proc.stderr.strip().splitlines()[-1], proc.stderr
-    assert not (tmp_path / "out").exists()
 
 
 def test_an_episode_whose_score_is_settled_stops_early():
