@@ -183,7 +183,7 @@ def run(cfg: schema.FreePlayConfig, run_dir: Path, resume: Path | None, resume_s
         if play.iteration == 0 and play.rounds == 0:
             log.info("stopped before the first round of episodes finished: nothing to save")
         else:
-            play.checkpoint()  # the state the next round starts from
+            play.checkpoint(stopped=True)  # the state the next round starts from
             log.info(stop_report(play.iteration, play.rounds, play.rounds_per_iteration,
                                  dropped=bar.bar.n - len(play.buffer) if play.single else None))
             log.info("resume with: python %s output_dir=%s", sys.argv[0], run_dir)

@@ -54,7 +54,6 @@ from ceeus_torchrl.runs.state import (
     truncate_csv_logs,
 )
 from ceeus_torchrl.runs.stopping import StopRequested
-from ceeus_torchrl.tasks import get_task
 
 
 @dataclass
@@ -99,7 +98,6 @@ class FreePlay:
         # A round: one episode of every env (of every worker); a stop keeps the finished rounds.
         self.round_steps = cfg.envs_per_iteration * cfg.env.episode_length
         self.rounds_per_iteration = cfg.env.episodes_per_iteration // cfg.envs_per_iteration
-        self.task = get_task(cfg.env.name, "free_play")
         self.env = collection.make_collection_env(
             cfg.env.name, device=device, seed=cfg.seed,
             num_envs=cfg.env.num_envs if self.single else 1,
@@ -132,8 +130,8 @@ class FreePlay:
         self.heldout = None
         if cfg.heldout_episodes > 0:
             self.heldout = heldout_episodes(
-                cfg.env.name, cfg.heldout_episodes, cfg.heldout_seed, max_episode_steps=cfg.env.episode_length,
-                **cfg.env.env_kwargs())
+                cfg.env.name, cfg.heldout_episodes, cfg.heldout_seed,
+                max_episode_steps=cfg.env.episode_length, **cfg.env.env_kwargs())
         self.at = Resumed(iteration=0, rounds=0, stats={}, history=[], logger_state=None,
                           planner_state=None)
         self.resumed = False
@@ -303,16 +301,17 @@ class FreePlay:
         """Whether the iteration just finished is checkpointed (every ``checkpoint_every``, and the last)."""
         return self.done or self.iteration % self.config.checkpoint_every == 0
 
-    def checkpoint(self) -> bool:
-        """Save the run as it is now, unless that state is saved already; whether it saved.
+    def checkpoint(self, *, stopped: bool = False) -> bool:
+        """Save the run as it is now; whether it saved.
 
-        At an iteration's end: the model checkpoint and the resume state. Inside an
-        iteration (a stop): the resume state with the rounds collected so far.
+        At an iteration's end: the model checkpoint and the resume state. ``stopped``
+        (a stop anywhere): only the resume state, with the rounds of episodes of the
+        current iteration collected so far (none is a round count too), unless this
+        state is saved already.
         """
-        if self.saved_at == (self.iteration, self.rounds):
+        if stopped and self.saved_at == (self.iteration, self.rounds):
             return False
-        partial = (None if self.rounds == 0 else
-                   {"rounds": self.rounds, "stats": self.stats.state_dict()})
+        partial = {"rounds": self.rounds, "stats": self.stats.state_dict()} if stopped else None
         save_checkpoint(self.run_dir, self.iteration, config=self.config, history=self.history,
                         model=self.model, trainer=self.trainer, reward=self.reward,
                         rnd_trainer=self.rnd_trainer, rng=self.boundary, buffer=self.buffer,

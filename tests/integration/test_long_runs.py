@@ -9,7 +9,6 @@ exit status, a second Ctrl-C).
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -17,15 +16,19 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import assert_same_run, final_state, run_in_process, sigint_on_call
+from helpers import (
+    ENV,
+    SMALL,
+    assert_same_run,
+    final_state,
+    run_in_process,
+    sigint_on_call,
+)
 
 from ceeus_torchrl import runs
 from ceeus_torchrl.runs import free_play
 
 ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per_iteration=3",
-         "num_threads=1")
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +40,7 @@ def uninterrupted(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("where", ["mid_episode", "mid_training", "while_checkpointing",
-                                   "last_round_then_training"])
+                                   "last_round_then_training", "first_round_between_checkpoints"])
 def test_a_stop_anywhere_resumes_into_the_uninterrupted_run(uninterrupted, tmp_path, monkeypatch,
                                                             where):
     # smoke: 3 rounds of one 10-step episode per iteration, 2 epochs of training.
@@ -46,16 +49,23 @@ def test_a_stop_anywhere_resumes_into_the_uninterrupted_run(uninterrupted, tmp_p
         "mid_training": (torch.optim.Adam, "step", 3),  # iteration 2's training
         "while_checkpointing": (free_play, "save_checkpoint", 1),  # after iteration 1
         "last_round_then_training": (runs.RunProgress, "training", 2),
+        # iteration 2, round 1, step 5, with iteration 1 not checkpointed: a partial state
+        # of 0 rounds, and no model checkpoint of iteration 1.
+        "first_round_between_checkpoints": (runs.RunProgress, "step", 35),
     }[where]
+    extra = ("checkpoint_every=2",) if where == "first_round_between_checkpoints" else ()
     run_dir = tmp_path / "run"
     with monkeypatch.context() as patch:
         calls = sigint_on_call(patch, *point)
-        status = run_in_process(run_dir)
+        status = run_in_process(run_dir, *extra)
     assert calls[0] >= point[2] and status == 128 + signal.SIGINT
     stopped, _ = final_state(run_dir)
     assert stopped["iteration"] < 3
     # Stopped right after a checkpoint, the checkpoint is the state to resume from.
     assert (stopped["partial"] is None) == (where == "while_checkpointing")
+    if extra:
+        assert stopped["iteration"] == 1 and stopped["partial"]["rounds"] == 0
+        assert not (run_dir / "checkpoints" / "model_iter_0001.pt").exists()
     assert run_in_process(run_dir) is None  # resumes (output_dir holds the run)
     assert_same_run(uninterrupted, run_dir)
 
