@@ -6,11 +6,13 @@ own modules (``schemas``, ``utils``, ``cee_us``), which are scripts, not a packa
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -63,13 +65,35 @@ def register_recipe(recipe: str) -> None:
     REGISTER[recipe]()
 
 
+def config_folder(recipe: str) -> Path:
+    """The folder of ``recipe``'s YAML config."""
+    return RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
+                                 else "offline" if recipe == "offline_rl" else "")
+
+
 def compose_recipe(recipe: str, *overrides: str):
     """The composed DictConfig, as the recipe's ``@hydra.main`` would get it."""
     register_recipe(recipe)
-    folder = RECIPES / "config" / ("analysis" if recipe in ANALYSIS_RECIPES
-                                   else "offline" if recipe == "offline_rl" else "")
-    with initialize_config_dir(config_dir=str(folder), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(config_folder(recipe)), version_base="1.3"):
         return compose(config_name=recipe, overrides=list(overrides))
+
+
+@contextlib.contextmanager
+def hydra_job(recipe: str, *overrides: str) -> Iterator:
+    """The composed config of a recipe run in this process, with Hydra's job state set
+    (``HydraConfig.get()``: the overrides, ``runtime.output_dir``) as its command line has it."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    register_recipe(recipe)  # another test may have stored another recipe's groups
+    with initialize_config_dir(str(config_folder(recipe)), version_base="1.3"):
+        cfg = compose(recipe, overrides=list(overrides), return_hydra_config=True)
+        with open_dict(cfg):
+            cfg.hydra.runtime.output_dir = str(cfg.output_dir)
+        HydraConfig.instance().set_config(cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        yield cfg
 
 
 def load_config(recipe: str, *overrides: str):
@@ -79,15 +103,9 @@ def load_config(recipe: str, *overrides: str):
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:
     """Run ``cee_us.py`` in this process as the command line would; its exit status (None: 0)."""
     import cee_us
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import open_dict
-    register_recipe("cee_us")  # another test may have stored another recipe's groups
+
     args = [*SMALL, f"output_dir={run_dir}", *overrides]
-    with initialize_config_dir(str(RECIPES / "config"), version_base="1.3"):
-        cfg = compose("cee_us", overrides=args, return_hydra_config=True)
-        HydraConfig.instance().set_config(cfg)
-        with open_dict(cfg):
-            del cfg["hydra"]
+    with hydra_job("cee_us", *args) as cfg:
         try:
             with runs.StopSignals() as stop:
                 cee_us.free_play(cfg, run_dir, args, stop)
@@ -156,11 +174,6 @@ def worker_specs_of(cfg, env, policy, seed: int):
         planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
 
 
-RECIPE_CONFIGS = {"cee_us": "cee_us", "zero_shot": "zero_shot", "evaluate": "evaluate",
-                  "offline_rl": "offline_rl", "heatmaps": "heatmaps", "analyse": "analyse",
-                  "plots": "plots"}
-
-
 def start_in_process(script: str, *overrides: str) -> str | int | None:
     """Run ``recipes/<script>``'s ``main`` in this process as its command line would;
     ``None`` on success, else the exit status or the one-line message it exits with.
@@ -171,26 +184,12 @@ def start_in_process(script: str, *overrides: str) -> str | int | None:
     """
     import importlib
 
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import open_dict
-
     name = Path(script).stem
-    register_recipe(name)
-    folder = RECIPES / "config" / ("analysis" if name in ANALYSIS_RECIPES
-                                   else "offline" if name == "offline_rl" else "")
-    with initialize_config_dir(str(folder), version_base="1.3"):
-        cfg = compose(RECIPE_CONFIGS[name], overrides=list(overrides), return_hydra_config=True)
+    with hydra_job(name, *overrides) as cfg:
         # Hydra's job directory, created before the recipe runs (a failed start removes it).
-        output_dir = Path(cfg.output_dir)
-        output_dir.mkdir(parents=True, exist_ok=True)
-        with open_dict(cfg):
-            cfg.hydra.runtime.output_dir = str(output_dir)
-        HydraConfig.instance().set_config(cfg)
-        with open_dict(cfg):
-            del cfg["hydra"]
-        module = importlib.import_module(name)
+        Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
         try:
-            module.main(cfg)
+            importlib.import_module(name).main(cfg)
         except SystemExit as exit_:
             return exit_.code
     return None
