@@ -10,6 +10,10 @@ and :mod:`ceeus_torchrl.builders` turns them into the library's objects.
 from __future__ import annotations
 
 import dataclasses
+import enum
+import functools
+import typing
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,9 +24,55 @@ from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
 from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble
 from ceeus_torchrl.models.layers import INIT_MODES
 from ceeus_torchrl.models.presets import NORMALIZER_MODES
-from ceeus_torchrl.planners import ICEMConfig
-from ceeus_torchrl.planners.icem import MATMUL_DTYPES
+from ceeus_torchrl.planners.imagination import MATMUL_DTYPES
 from ceeus_torchrl.rewards.disagreement import DISAGREEMENT_KINDS, DISAGREEMENT_SPACES
+
+
+class Choice(str, enum.Enum):
+    """A setting with fixed choices, as an ``Enum`` type that Hydra checks by itself.
+
+    A field typed with a :func:`choices` Enum is checked by OmegaConf on the
+    command line (``Invalid value 'x', expected one of [...]``) and by
+    :func:`check_choices` where a section is built in Python, which then stores
+    the plain string: configs, checkpoints and logs hold strings (a checkpoint
+    loads with ``weights_only=True``), and code compares them with strings.
+    """
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self.value), spec)
+
+
+def choices(name: str, values: Iterable[str], module: str) -> type[Choice]:
+    """The :class:`Choice` Enum ``name`` of ``values`` (``module``: where it is defined)."""
+    return Choice(name, [(v, v) for v in values], module=module)  # type: ignore[return-value]
+
+
+@functools.cache
+def _choice_fields(cls: type) -> tuple[tuple[str, type[Choice]], ...]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        kinds = [t for t in (hints[f.name], *typing.get_args(hints[f.name]))
+                 if isinstance(t, type) and issubclass(t, Choice)]
+        out += [(f.name, kinds[0])] if kinds else []
+    return tuple(out)
+
+
+def check_choices(section: object) -> None:
+    """Check every :class:`Choice`-typed field of the dataclass ``section`` and store
+    its plain string (``None`` stays where the field allows it)."""
+    for name, kind in _choice_fields(type(section)):
+        value = getattr(section, name)
+        if value is None:
+            continue
+        if value not in kind._value2member_map_:
+            choices_ = ", ".join(repr(v) for v in kind._value2member_map_)
+            raise ValueError(f"{type(section).__name__}.{name} must be one of {choices_}, "
+                             f"got {value!r}")
+        object.__setattr__(section, name, str(kind(value).value))
 
 
 def require(section: object, ok: bool, name: str, expected: str) -> None:
@@ -43,22 +93,22 @@ def one_of(section: object, name: str, choices: tuple[Any, ...]) -> None:
 
 
 # ------------------------------------------------------------------ sections
-@dataclass(frozen=True)
-class PlannerSection(ICEMConfig):
-    """:class:`ICEMConfig` plus the two device options of :class:`ICEMPlanner`."""
+MatmulDtype = choices("MatmulDtype", MATMUL_DTYPES, __name__)
+"""``planner_options.matmul_dtype``: ``float32`` (the paper's) or ``bfloat16``."""
+
+
+@dataclass
+class PlannerOptions:
+    """How :class:`ICEMPlanner` runs (the ``planner_options`` section, beside the
+    ``planner``'s :class:`ICEMConfig`): neither changes the algorithm."""
 
     compile: bool = True
     """torch.compile the imagined step (CPU: ~2x faster after a 20-30 s compile)."""
-    matmul_dtype: str = "float32"
+    matmul_dtype: MatmulDtype = "float32"
     """``bfloat16``: the world model's hidden GEMMs in bf16 while planning (not the paper's)."""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        one_of(self, "matmul_dtype", tuple(MATMUL_DTYPES))
-
-    def icem(self) -> ICEMConfig:
-        """The :class:`ICEMConfig` fields alone."""
-        return ICEMConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(ICEMConfig)})
+        check_choices(self)
 
 
 @dataclass
@@ -130,6 +180,13 @@ ENV_SECTIONS: dict[str, type[EnvSection]] = {
 }
 
 
+NormalizerMode = choices("NormalizerMode", NORMALIZER_MODES, __name__)
+InitMode = choices("InitMode", INIT_MODES, __name__)
+DisagreementKind = choices("DisagreementKind", DISAGREEMENT_KINDS, __name__)
+DisagreementSpace = choices("DisagreementSpace", DISAGREEMENT_SPACES, __name__)
+WandbMode = choices("WandbMode", ("online", "offline", "disabled"), __name__)
+
+
 @dataclass
 class TrainSection:
     """:class:`~ceeus_torchrl.models.EnsembleTrainer` settings (``training_preset``)."""
@@ -138,7 +195,7 @@ class TrainSection:
     weight_decay: float = MISSING
     batch_size: int = MISSING
     epochs: int = MISSING
-    normalizer_mode: str = MISSING  # running | full_buffer
+    normalizer_mode: NormalizerMode = MISSING
     adam_eps: float = MISSING
     compile: bool = True
     """torch.compile the training step (same losses; ~1.5-2x faster on a CPU after a
@@ -149,11 +206,11 @@ class TrainSection:
     cores ``W`` threads use them (``bench_training.py``: 1.4-1.85x at 2 threads)."""
 
     def __post_init__(self) -> None:
+        check_choices(self)
         at_least(self, 1, "batch_size", "epochs")
         require(self, self.lr > 0, "lr", "> 0")
         require(self, self.weight_decay >= 0, "weight_decay", ">= 0")
         require(self, self.adam_eps > 0, "adam_eps", "> 0")
-        one_of(self, "normalizer_mode", NORMALIZER_MODES)
         if self.num_threads is not None:
             at_least(self, 1, "num_threads")
 
@@ -166,12 +223,12 @@ class ModelSection:
     hidden: int = MISSING
     num_layers: int = MISSING
     ensemble_size: int = MISSING
-    init: str = MISSING  # truncated_normal | original_untruncated
+    init: InitMode = MISSING
     train: TrainSection = MISSING
 
     def __post_init__(self) -> None:
+        check_choices(self)
         at_least(self, 1, "hidden", "num_layers")
-        one_of(self, "init", INIT_MODES)
         # intrinsic_reward=disagreement needs two (FreePlayConfig checks it).
         at_least(self, 1, "ensemble_size")
 
@@ -210,13 +267,12 @@ class DisagreementSection(IntrinsicRewardSection):
     """CEE-US: the ensemble's disagreement (:class:`EnsembleDisagreementReward`)."""
 
     name: str = "disagreement"
-    disagreement: str = "std"  # std (the original) | var
-    space: str = "raw"  # raw (the original) | normalized
+    disagreement: DisagreementKind = "std"  # std (the original) | var
+    space: DisagreementSpace = "raw"  # raw (the original) | normalized
 
     def __post_init__(self) -> None:
         one_of(self, "name", ("disagreement",))
-        one_of(self, "disagreement", DISAGREEMENT_KINDS)
-        one_of(self, "space", DISAGREEMENT_SPACES)
+        check_choices(self)
 
 
 @dataclass
@@ -258,14 +314,15 @@ INTRINSIC_REWARDS: dict[str, type[IntrinsicRewardSection]] = {
 @dataclass
 class WandbSection:
     project: str = "ceeus_torchrl"
-    mode: str = "online"
+    mode: WandbMode = "online"
 
     def __post_init__(self) -> None:
-        one_of(self, "mode", ("online", "offline", "disabled"))
+        check_choices(self)
 
 
 COLLECTORS = ("single", "multisync", "ray")
 """The ``collector`` options: this process, local worker processes, Ray actors."""
+CollectorName = choices("CollectorName", COLLECTORS, __name__)
 
 
 @dataclass
@@ -283,12 +340,12 @@ class CollectorSection:
     under load than more).
     """
 
-    name: str = "single"
+    name: CollectorName = "single"
     workers: int = 1
     worker_threads: int = 1
 
     def __post_init__(self) -> None:
-        one_of(self, "name", COLLECTORS)
+        check_choices(self)
         at_least(self, 1, "workers", "worker_threads")
         if self.name == "single":
             require(self, self.workers == 1, "workers",

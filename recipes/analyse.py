@@ -156,4 +156,4 @@ def analyse(raw: DictConfig, out_dir: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

@@ -241,4 +241,4 @@ def stop_report(iteration: int, rounds: int, rounds_per_iteration: int,
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

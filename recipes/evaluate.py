@@ -41,7 +41,7 @@ from schemas import common
 from schemas import evaluate as schema
 from tqdm import tqdm
 
-from ceeus_torchrl import collection, evaluation
+from ceeus_torchrl import collection, evaluation, runs
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.runs import one_line_errors
 
@@ -52,8 +52,8 @@ def play(episodes: Sequence[evaluation.Episode], cfg: schema.EvaluateConfig,
          on_step=None) -> Iterator[dict]:
     """Each episode's result row, as it finishes: in this process (``on_step(env, td)``
     after every env step) or on Ray actors."""
-    worker_args = {"planner": cfg.planner_settings, "compile": cfg.planner.compile,
-                   "matmul_dtype": cfg.planner.matmul_dtype, "device": cfg.device,
+    worker_args = {"planner": cfg.planner_settings, "compile": cfg.planner_options.compile,
+                   "matmul_dtype": cfg.planner_options.matmul_dtype, "device": cfg.device,
                    "threads": cfg.worker_threads}
     workers = min(cfg.workers, len(episodes))
     if workers <= 1 and cfg.ray.address is None:
@@ -136,7 +136,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
 
     # Resume: the episodes already in episodes.jsonl, if played with these settings.
     settings = {"forms": cfg.forms, "planner": cfg.planner_settings, "seed": cfg.seed,
-                "episode_length": cfg.episode_length, "matmul_dtype": cfg.planner.matmul_dtype}
+                "episode_length": cfg.episode_length, "matmul_dtype": cfg.planner_options.matmul_dtype}
     fingerprint = evaluation.settings_fingerprint(settings)
     results_file = out_dir / "episodes.jsonl"
     done = evaluation.read_results(results_file)
@@ -190,4 +190,4 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

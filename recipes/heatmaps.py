@@ -160,4 +160,4 @@ def _slug(text: str) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

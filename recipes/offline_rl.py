@@ -377,4 +377,4 @@ def write_table(results: list[dict[str, Any]], cfg: schema.OfflineRLConfig, run_
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

@@ -39,7 +39,7 @@ from schemas import free_play as free_play_schema
 
 from ceeus_torchrl.analysis.plots import plot_free_play
 from ceeus_torchrl.errors import ConfigError
-from ceeus_torchrl.runs import find_resume_state, method_name, one_line_errors
+from ceeus_torchrl.runs import find_resume_state, launch, method_name, one_line_errors
 
 schema.register_plots()
 
@@ -133,4 +133,4 @@ def plots(raw: DictConfig, out_dir: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    launch(main)  # a command line Hydra cannot compose exits in one line

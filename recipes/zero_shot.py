@@ -35,7 +35,6 @@ from tqdm import tqdm
 from ceeus_torchrl import evaluation, runs, video
 from ceeus_torchrl.errors import ConfigError
 from ceeus_torchrl.models import checkpoint_path
-from ceeus_torchrl.tasks import get_task
 
 # The schema and one task option per registered task, generated from the library.
 schema.register_zero_shot()
@@ -50,7 +49,7 @@ def main(raw: DictConfig) -> None:
 
 def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     cfg: schema.ZeroShotConfig = common.load(raw)  # exits naming the key of a bad value
-    task = get_task(cfg.env, cfg.task.name)
+    task = cfg.task.definition
     # The planner after planner.profile, resolved once, so config.yaml holds what runs
     # (--cfg job prints the config as composed, before this resolution).
     cfg = common.resolve_planner(cfg, task, HydraConfig.get().overrides.task)
@@ -63,8 +62,8 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     spec = cfg.task_spec()
     steps = cfg.task.episode_length or task.episode_length(cfg.num_objects)
     worker = evaluation.EpisodeWorker(
-        dataclasses.asdict(cfg.planner.icem()),
-        compile=cfg.planner.compile, matmul_dtype=cfg.planner.matmul_dtype,
+        dataclasses.asdict(cfg.planner), compile=cfg.planner_options.compile,
+        matmul_dtype=cfg.planner_options.matmul_dtype,
         device=str(device), threads=cfg.num_threads)
     if cfg.model == "ground_truth":  # the simulator itself plans (threads: cfg.num_threads)
         checkpoint, method, iteration = (evaluation.GROUND_TRUTH,
@@ -128,4 +127,4 @@ def write_results(cfg: schema.ZeroShotConfig, task, method: str, checkpoint: str
 
 
 if __name__ == "__main__":
-    main()
+    runs.launch(main)  # a command line Hydra cannot compose exits in one line

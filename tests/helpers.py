@@ -97,7 +97,9 @@ def hydra_job(recipe: str, *overrides: str) -> Iterator:
 
 
 def load_config(recipe: str, *overrides: str):
-    return common.load(compose_recipe(recipe, *overrides))
+    """A recipe's checked config; a bad one exits in one line, as on its command line."""
+    with runs.one_line_config_errors():
+        return common.load(compose_recipe(recipe, *overrides))
 
 
 def run_in_process(run_dir: Path, *overrides: str) -> int | None:
@@ -171,7 +173,7 @@ def worker_specs_of(cfg, env, policy, seed: int):
     return collection.worker_specs(
         env, policy, env=cfg.env, workers=cfg.collector.workers,
         threads=cfg.collector.worker_threads, seed=seed, device=CPU, model=cfg.model,
-        planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
+        planner=cfg.planner, planner_options=cfg.planner_options, intrinsic_reward=cfg.intrinsic_reward)
 
 
 def start_in_process(script: str, *overrides: str) -> str | int | None:
@@ -185,11 +187,11 @@ def start_in_process(script: str, *overrides: str) -> str | int | None:
     import importlib
 
     name = Path(script).stem
-    with hydra_job(name, *overrides) as cfg:
-        # Hydra's job directory, created before the recipe runs (a failed start removes it).
-        Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
-        try:
+    try:
+        with runs.one_line_config_errors(), hydra_job(name, *overrides) as cfg:
+            # Hydra's job directory, created before the recipe runs (a failed start removes it).
+            Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
             importlib.import_module(name).main(cfg)
-        except SystemExit as exit_:
-            return exit_.code
+    except SystemExit as exit_:
+        return exit_.code
     return None

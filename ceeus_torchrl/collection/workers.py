@@ -23,12 +23,13 @@ if TYPE_CHECKING:
     from torchrl.collectors import BaseCollector
     from torchrl.envs import EnvBase
 
+    from ceeus_torchrl.planners import ICEMConfig
     from ceeus_torchrl.sections import (
         CollectorSection,
         EnvSection,
         IntrinsicRewardSection,
         ModelSection,
-        PlannerSection,
+        PlannerOptions,
         RaySection,
     )
 
@@ -53,7 +54,8 @@ class WorkerSpec:
     threads: int
     device: str
     model: ModelSection | None = None  # None: no planner (random or scripted actions)
-    planner: PlannerSection | None = None
+    planner: ICEMConfig | None = None
+    planner_options: PlannerOptions | None = None
     intrinsic_reward: IntrinsicRewardSection | None = None
     weights: dict | None = None  # the policy's weights (model and reward) when the collector starts
 
@@ -80,8 +82,9 @@ def worker_policy(spec: WorkerSpec) -> PlanningPolicy:
                      max_episode_steps=spec.episode_length, **spec.env_kwargs)
     model = make_world_model(spec.model, probe).to(spec.device)
     reward = make_intrinsic_reward(spec.intrinsic_reward, model, probe)
-    planner = make_planner(spec.planner.icem(), probe, model, reward, seed=spec.planner_seed,
-                           compile=spec.planner.compile, matmul_dtype=spec.planner.matmul_dtype)
+    options = spec.planner_options
+    planner = make_planner(spec.planner, probe, model, reward, seed=spec.planner_seed,
+                           compile=options.compile, matmul_dtype=options.matmul_dtype)
     probe.close()
     policy = PlanningPolicy(planner, model, reward)
     policy.load_state_dict(spec.weights)
@@ -98,7 +101,8 @@ def worker_explorer(spec: WorkerSpec) -> TensorDictModuleBase:
 
 def worker_specs(probe: EnvBase, policy: TensorDictModuleBase | None, *, env: EnvSection,
                  workers: int, threads: int, seed: int, device: torch.device,
-                 model: ModelSection | None = None, planner: PlannerSection | None = None,
+                 model: ModelSection | None = None, planner: ICEMConfig | None = None,
+                 planner_options: PlannerOptions | None = None,
                  intrinsic_reward: IntrinsicRewardSection | None = None) -> list[WorkerSpec]:
     """One :class:`WorkerSpec` per worker: distinct, deterministic env and planner seeds.
 
@@ -108,7 +112,7 @@ def worker_specs(probe: EnvBase, policy: TensorDictModuleBase | None, *, env: En
     (:func:`env_seeds`) and plans with the generator seeded ``seed + j``, as
     one ``SerialEnv`` of all ``W * K`` envs and one planner over them would.
     ``policy``: a :class:`PlanningPolicy` (its weights, and the ``model``,
-    ``planner`` and ``intrinsic_reward`` sections, go to the workers, who
+    ``planner``, ``planner_options`` and ``intrinsic_reward`` sections, go to the workers, who
     build their own), a scripted explorer or ``None`` (random actions).
     """
     k = env.num_envs
@@ -121,6 +125,7 @@ def worker_specs(probe: EnvBase, policy: TensorDictModuleBase | None, *, env: En
         num_envs=k, env_seed=seeds[w * k], planner_seed=seed + w * k,
         threads=threads, device=str(device),
         model=model if planning else None, planner=planner if planning else None,
+        planner_options=planner_options if planning else None,
         intrinsic_reward=intrinsic_reward if planning else None, weights=weights,
     ) for w in range(workers)]
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from ceeus_torchrl.runs.cli import (
     latest_run,
+    launch,
     log_file,
+    one_line_config_errors,
     one_line_errors,
     remove_if_empty,
     resolve_device,
@@ -64,11 +66,13 @@ __all__ = [
     "hparams",
     "iteration_line",
     "latest_run",
+    "launch",
     "load_resume_state",
     "log_file",
     "logger_state",
     "make_logger",
     "method_name",
+    "one_line_config_errors",
     "one_line_errors",
     "read_resume_state",
     "remove_if_empty",

@@ -1,12 +1,12 @@
-"""What a command-line run needs around the library: one-line errors, a log file, the
-device, the seeds, and the newest run of a kind (``resume=latest``)."""
+"""What a command-line run needs around the library: one-line errors (Hydra's included),
+a log file, the device, the seeds, and the newest run of a kind (``resume=latest``)."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,56 @@ def remove_if_empty(folder: Path) -> None:
         folder.rmdir()
 
 
+_ONE_LINE = "CEEUS_ONE_LINE_ERRORS"
+"""Set by :func:`launch`: it asked Hydra to raise (``HYDRA_FULL_ERROR``), the user did not."""
+
+
+def _full_traceback() -> bool:
+    return os.environ.get("HYDRA_FULL_ERROR") == "1" and os.environ.get(_ONE_LINE) != "1"
+
+
+def launch(main: Callable[[], object]) -> None:
+    """Run a recipe's ``@hydra.main`` function; a command line that Hydra cannot compose
+    (an unknown option, a value of the wrong type or not among a setting's choices)
+    exits with one line naming the key, as the recipes' own start-up errors do.
+
+    Hydra raises its errors instead of printing its report while ``HYDRA_FULL_ERROR=1``,
+    so this sets it; a user who sets it gets Hydra's full report and tracebacks.
+    """
+    if _full_traceback():
+        main()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = os.environ[_ONE_LINE] = "1"
+    with one_line_config_errors():
+        main()
+
+
+@contextlib.contextmanager
+def one_line_config_errors() -> Iterator[None]:
+    """Turn Hydra's and OmegaConf's composition errors in the block into
+    ``SystemExit("config error: KEY: message")``, one line."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        yield
+    except (HydraException, OmegaConfBaseException) as err:
+        raise SystemExit(f"config error: {_composition_message(err)}") from None
+
+
+def _composition_message(err: BaseException) -> str:
+    from hydra.errors import MissingConfigException
+
+    if isinstance(err, MissingConfigException) and err.missing_cfg_file:
+        group, _, option = err.missing_cfg_file.rpartition("/")
+        known = f" (options: {', '.join(err.options)})" if err.options else ""
+        return f"{group + '=' if group else ''}{option}: no such option{known}"
+    cause = err.__cause__ if err.__cause__ is not None else err
+    key = getattr(cause, "full_key", None)
+    first = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+    return f"{key}: {first}" if key else first
+
+
 @contextlib.contextmanager
 def one_line_errors(run_dir: Path) -> Iterator[None]:
     """Report any error of the block as one line; remove ``run_dir`` if it is still empty.
@@ -35,7 +85,7 @@ def one_line_errors(run_dir: Path) -> Iterator[None]:
         yield
     except BaseException as err:
         remove_if_empty(run_dir)
-        if isinstance(err, SystemExit) or os.environ.get("HYDRA_FULL_ERROR") == "1":
+        if isinstance(err, SystemExit) or _full_traceback():
             raise
         if isinstance(err, KeyboardInterrupt):
             raise ConfigError("interrupted") from None

@@ -110,8 +110,8 @@ class FreePlay:
         self.rnd_trainer = builders.make_rnd_trainer(cfg.intrinsic_reward, self.reward,
                                                      seed=cfg.seed)
         self.planner = builders.make_planner(
-            cfg.planner.icem(), self.env, self.model, self.reward, seed=cfg.seed,
-            compile=cfg.planner.compile, matmul_dtype=cfg.planner.matmul_dtype)
+            cfg.planner, self.env, self.model, self.reward, seed=cfg.seed,
+            compile=cfg.planner_options.compile, matmul_dtype=cfg.planner_options.matmul_dtype)
         # policy=random is the baseline for the interaction metrics, policy=scripted the
         # env's scripted explorer (interaction-rich data): the same loop, no planning.
         if cfg.policy == "icem":
@@ -204,7 +204,8 @@ class FreePlay:
             specs = None if self.single else collection.worker_specs(
                 self.env, self.policy, env=cfg.env, workers=cfg.collector.workers,
                 threads=cfg.collector.worker_threads, seed=self.seed, device=self.device,
-                model=cfg.model, planner=cfg.planner, intrinsic_reward=cfg.intrinsic_reward)
+                model=cfg.model, planner=cfg.planner, planner_options=cfg.planner_options,
+                intrinsic_reward=cfg.intrinsic_reward)
             self.collector = collection.make_collector(
                 cfg.collector, env=self.env if self.single else None, policy=self.policy,
                 specs=specs, device=self.device, frames_per_batch=self.round_steps,

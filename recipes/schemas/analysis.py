@@ -10,12 +10,20 @@ from typing import Any, ClassVar
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
+from ceeus_torchrl.metrics.prediction_error import ERRORS, PREDICTIONS
 from ceeus_torchrl.sections import (
     at_least,
-    one_of,
+    check_choices,
+    choices,
     require,
 )
 from schemas.common import BudgetedConfig
+
+Prediction = choices("Prediction", PREDICTIONS, __name__)
+ErrorKind = choices("ErrorKind", ERRORS, __name__)
+Spread = choices("Spread", ("minmax", "std"), __name__)
+Velocity = choices("Velocity", ("zero", "recorded"), __name__)
+Reduction = choices("Reduction", ("mean", "max"), __name__)
 
 ANALYSE_BUDGETS: dict[str, dict[str, int]] = {
     "paper": {"episodes": 50, "horizon": 50},  # supplementary §D: 50 rollouts, H = 50
@@ -47,24 +55,21 @@ class AnalyseConfig(BudgetedConfig):
     horizon: int | None = None
     stride: int | None = None
     seed: int = 10
-    prediction: str = "ensemble_mean"
-    error: str = "squared"
+    prediction: Prediction = "ensemble_mean"
+    error: ErrorKind = "squared"
     device: str = "cpu"
     num_threads: int | None = 1
     output_dir: str = "runs/analyse/${now:%Y%m%d-%H%M%S}"
     BUDGETS: ClassVar[dict[str, dict[str, Any]]] = ANALYSE_BUDGETS
 
     def __post_init__(self) -> None:
-        from ceeus_torchrl.metrics.prediction_error import ERRORS, PREDICTIONS
-
         super().__post_init__()
+        check_choices(self)
         require(self, len(self.checkpoints) > 0, "checkpoints",
                  "a non-empty list of checkpoints, run directories or pretrained:NAME")
         if self.labels is not None:
             require(self, len(self.labels) == len(self.checkpoints), "labels",
                      f"a list of {len(self.checkpoints)} names, one per checkpoint")
-        one_of(self, "prediction", PREDICTIONS)
-        one_of(self, "error", ERRORS)
         require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'cpu', 'cuda' or 'cuda:N'")
         at_least(self, 0, "seed")
@@ -91,13 +96,13 @@ class PlotsConfig:
     """
 
     runs: list[str] = MISSING
-    spread: str = "minmax"
+    spread: Spread = "minmax"
     title: str | None = None
     output_dir: str = "runs/plots/${now:%Y%m%d-%H%M%S}"
 
     def __post_init__(self) -> None:
         require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play run directories")
-        one_of(self, "spread", ("minmax", "std"))
+        check_choices(self)
 
 
 def register_plots() -> None:
@@ -144,8 +149,8 @@ class HeatmapConfig(BudgetedConfig):
     cells: int | None = None
     num_actions: int | None = None
     half_extent: float | None = None
-    velocity: str = "zero"
-    reduction: str = "mean"
+    velocity: Velocity = "zero"
+    reduction: Reduction = "mean"
     shared_scale: bool = True
     chunk_size: int = 2048
     compile: bool | None = None
@@ -166,8 +171,7 @@ class HeatmapConfig(BudgetedConfig):
         for name in ("bin_size", "half_extent"):
             if getattr(self, name) is not None:
                 require(self, getattr(self, name) > 0, name, "> 0 (metres)")
-        one_of(self, "velocity", ("zero", "recorded"))
-        one_of(self, "reduction", ("mean", "max"))
+        check_choices(self)
         require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
 

@@ -17,12 +17,16 @@ from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.sections import (
-    PlannerSection,
+    PlannerOptions,
     at_least,
+    choices,
     one_of,
     require,
 )
 from ceeus_torchrl.tasks import Task
+
+LoggerName = choices("LoggerName", ("csv", "tensorboard", "wandb"), __name__)
+"""A recipe's TorchRL logger."""
 
 
 @dataclass
@@ -41,7 +45,8 @@ class RecipeConfig:
     num_threads: int | None = 1  # torch CPU threads (null: torch's default, every core)
     video: bool = False
     video_steps: int = 100  # frames: the reset state and video_steps - 1 steps
-    planner: PlannerSection = field(default_factory=PlannerSection)
+    planner: ICEMConfig = field(default_factory=ICEMConfig)
+    planner_options: PlannerOptions = field(default_factory=PlannerOptions)
     output_dir: str = MISSING
 
     def __post_init__(self) -> None:

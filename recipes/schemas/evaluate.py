@@ -12,24 +12,26 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from ceeus_torchrl.planners import ICEMConfig
-from ceeus_torchrl.planners.icem import MATMUL_DTYPES
 from ceeus_torchrl.sections import (
+    PlannerOptions,
     RaySection,
     at_least,
-    one_of,
+    check_choices,
+    choices,
     require,
 )
 from ceeus_torchrl.tasks.base import ENVS
 from schemas.common import optional_fields
 
-EvalPlannerSection = dataclasses.make_dataclass(
-    "EvalPlannerSection",
-    [*optional_fields(ICEMConfig),
-     ("compile", bool, field(default=True)), ("matmul_dtype", str, field(default="float32"))],
+PlannerOverrides = dataclasses.make_dataclass(
+    "PlannerOverrides", optional_fields(ICEMConfig),
     namespace={"__doc__": (
-        "``evaluate.py``'s planner: each task's own values (the original configs, Table S4 "
-        "with ``profile=paper``); a field set here overrides it in every task.")},
+        "``evaluate.py``'s planner: :class:`ICEMConfig`'s fields, each ``None`` (the task's "
+        "own value: the original configs, Table S4 with ``profile=paper``) unless set, "
+        "which overrides it in every task.")},
 )
+Forms = choices("Forms", ("published", "paper"), __name__)
+EnvName = choices("EnvName", ENVS, __name__)
 
 
 @dataclass
@@ -52,13 +54,14 @@ class EvaluateConfig:
 
     runs: list[str] = MISSING
     tasks: list[str] = MISSING
-    env: str | None = None  # the runs' env; needed when runs hold only ground_truth, do_nothing
+    env: EnvName | None = None  # the runs' env; needed when runs hold only ground_truth, do_nothing
     iterations: list[int] | None = None
     episodes: int = 100
     episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)
     seed: int | None = None
-    forms: str = "published"
-    planner: Any = field(default_factory=EvalPlannerSection)
+    forms: Forms = "published"
+    planner: Any = field(default_factory=PlannerOverrides)
+    planner_options: PlannerOptions = field(default_factory=PlannerOptions)
     workers: int = 1
     worker_threads: int = 1
     device: str = "cpu"
@@ -66,10 +69,10 @@ class EvaluateConfig:
     output_dir: str = "runs/evaluate/${now:%Y%m%d-%H%M%S}"
 
     def __post_init__(self) -> None:
+        check_choices(self)
         require(self, len(self.runs) > 0, "runs", "a non-empty list of free-play runs")
         require(self, len(self.tasks) > 0, "tasks", "a non-empty list such as [push, push:6]")
         at_least(self, 1, "episodes", "worker_threads")
-        one_of(self, "forms", ("published", "paper"))
         require(self, re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'cpu', 'cuda' or 'cuda:N'")
         if self.seed is not None:
@@ -77,9 +80,6 @@ class EvaluateConfig:
         if self.episode_length is not None:
             at_least(self, 1, "episode_length")
         at_least(self, 1, "workers")
-        one_of(self.planner, "matmul_dtype", tuple(MATMUL_DTYPES))
-        if self.env is not None:
-            one_of(self, "env", ENVS)
 
     @property
     def planner_settings(self) -> dict[str, Any]:

@@ -29,12 +29,15 @@ from ceeus_torchrl.sections import (
     RNDSection,
     WandbSection,
     at_least,
+    check_choices,
+    choices,
     one_of,
     require,
 )
 from ceeus_torchrl.tasks import get_task
 from ceeus_torchrl.tasks.base import FreePlayTask
 from schemas.common import (
+    LoggerName,
     RecipeConfig,
     constructor_defaults,
     load,
@@ -43,6 +46,9 @@ from schemas.common import (
     resolve_planner,
     schema,
 )
+
+Policy = choices("Policy", ("icem", "random", "scripted"), __name__)
+WallCheck = choices("WallCheck", ("position", "original"), __name__)
 
 
 @dataclass
@@ -53,11 +59,11 @@ class FreePlayConfig(RecipeConfig):
     model: Any = MISSING
     # icem (CEE-US) | random (a baseline for the interaction metrics) | scripted (the env's
     # noisy scripted explorer, ceeus_torchrl.explorers: data rich in object interactions)
-    policy: str = "icem"
+    policy: Policy = "icem"
     # auto: continue the run in output_dir if it holds one; true: require one; false: refuse
     # one; latest: continue the newest run of this env and model next to output_dir
     resume: bool | str = "auto"
-    logger: str = "csv"  # csv | tensorboard | wandb
+    logger: LoggerName = "csv"
     wandb: WandbSection = field(default_factory=WandbSection)
     checkpoint_every: int = 25  # iterations (one is always written at the end)
     plot_every: int = 25  # iterations (one plot is always made at the end)
@@ -66,7 +72,7 @@ class FreePlayConfig(RecipeConfig):
     heatmap_every: int = 0
     heatmap_bin_size: float | None = None
     # PLAYGROUND wall metric: position | original (also tests velocities, docs/deviations.md D18)
-    wall_check: str = "original"
+    wall_check: WallCheck = "original"
     heldout_episodes: int = 50  # held-out model-test episodes, collected once (the original: 50)
     heldout_seed: int = 10  # env seed of the held-out set (the original's)
     intrinsic_reward: Any = MISSING  # the intrinsic_reward group: disagreement | rnd
@@ -76,7 +82,7 @@ class FreePlayConfig(RecipeConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        one_of(self, "policy", ("icem", "random", "scripted"))
+        check_choices(self)
         if self.policy == "scripted":
             from ceeus_torchrl.explorers import SCRIPTED_EXPLORERS
 
@@ -84,8 +90,6 @@ class FreePlayConfig(RecipeConfig):
                      f"icem or random with env={self.env.name}: only "
                      f"{', '.join(SCRIPTED_EXPLORERS)} have a scripted explorer")
         one_of(self, "resume", ("auto", True, False, "latest"))
-        one_of(self, "logger", ("csv", "tensorboard", "wandb"))
-        one_of(self, "wall_check", ("position", "original"))
         at_least(self, 1, "checkpoint_every", "plot_every")
         at_least(self, 0, "heldout_episodes", "heldout_seed", "heatmap_every")
         if self.heatmap_bin_size is not None:
@@ -138,9 +142,14 @@ def free_play_node(saved: Mapping[str, Any]) -> DictConfig:
 
 
 def saved_free_play_config(saved: Mapping[str, Any]) -> dict[str, Any]:
-    """A saved free-play config in this version's layout (older runs name no intrinsic reward)."""
+    """A saved free-play config in this version's layout (older runs name no intrinsic
+    reward and keep the planner's options in ``planner``)."""
     saved = dict(saved)
     saved["intrinsic_reward"] = {"name": "disagreement", **saved.get("intrinsic_reward", {})}
+    planner = dict(saved.get("planner", {}))
+    moved = {k: planner.pop(k) for k in ("compile", "matmul_dtype") if k in planner}
+    saved["planner"] = planner
+    saved["planner_options"] = {**moved, **saved.get("planner_options", {})}
     return saved
 
 
@@ -219,7 +228,7 @@ def resumed_config(cfg: DictConfig, saved: Mapping, overrides: Iterable[str]) ->
     :class:`ConfigError` listing the keys that differ.
     """
     overrides = list(overrides)
-    current, old = flat_config(cfg), flat_config(dict(saved))
+    current, old = flat_config(cfg), flat_config(saved_free_play_config(saved))
     named = named_keys(overrides)
     extend = EXTENDABLE_KEY in named
     if not named <= current.keys():  # a group option: every key, the planner resolved

@@ -10,14 +10,16 @@ from typing import Any, ClassVar
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
+from ceeus_torchrl.offline.data import HER_STRATEGIES
 from ceeus_torchrl.sections import (
     WandbSection,
     at_least,
-    one_of,
+    check_choices,
+    choices,
     require,
 )
 from ceeus_torchrl.tasks import get_task, task_names
-from schemas.common import BudgetedConfig
+from schemas.common import BudgetedConfig, LoggerName
 
 OFFLINE_RL_BUDGETS: dict[str, dict[str, Any]] = {
     "paper": {"steps": 200_000, "eval_every": 5_000, "eval_episodes": 50, "test_episodes": 100},
@@ -26,6 +28,8 @@ OFFLINE_RL_BUDGETS: dict[str, dict[str, Any]] = {
 """``offline_rl.py``'s loop sizes per ``budget=`` option (where not given)."""
 
 OFFLINE_RL_ENVS = ("playground", "construction")
+OfflineRLEnv = choices("OfflineRLEnv", OFFLINE_RL_ENVS, __name__)
+HERStrategy = choices("HERStrategy", HER_STRATEGIES, __name__)
 """The envs of the offline-RL study (§C.5)."""
 
 HER_DEFAULTS = {"playground": "future", "construction": "none"}
@@ -41,14 +45,11 @@ class HERSection:
     transitions per original one, a share ``k / (k + 1)`` of every batch.
     """
 
-    strategy: str | None = None
+    strategy: HERStrategy | None = None
     replay_k: int = 4
 
     def __post_init__(self) -> None:
-        from ceeus_torchrl.offline.data import HER_STRATEGIES
-
-        if self.strategy is not None:
-            one_of(self, "strategy", HER_STRATEGIES)
+        check_choices(self)
         at_least(self, 0, "replay_k")
 
 
@@ -75,7 +76,7 @@ class OfflineRLConfig(BudgetedConfig):
     ``None``: the ``budget``'s.
     """
 
-    env: str = MISSING
+    env: OfflineRLEnv = MISSING
     tasks: list[str] = MISSING
     datasets: list[str] = MISSING
     labels: list[str] | None = None
@@ -92,7 +93,7 @@ class OfflineRLConfig(BudgetedConfig):
     seed: int = 0
     device: str = "auto"
     num_threads: int | None = 1
-    logger: str = "csv"  # csv | tensorboard | wandb
+    logger: LoggerName = "csv"
     wandb: WandbSection = field(default_factory=WandbSection)
     output_dir: str = "runs/offline_rl/${env}_${now:%Y%m%d-%H%M%S}"
     BUDGETS: ClassVar[dict[str, dict[str, Any]]] = OFFLINE_RL_BUDGETS
@@ -101,7 +102,7 @@ class OfflineRLConfig(BudgetedConfig):
         from ceeus_torchrl.tasks.goals import GoalReachingTask
 
         super().__post_init__()
-        one_of(self, "env", OFFLINE_RL_ENVS)
+        check_choices(self)
         require(self, len(self.tasks) > 0, "tasks", "a non-empty list of goal tasks")
         goal_tasks = [n for n in task_names(self.env)
                       if isinstance(get_task(self.env, n), GoalReachingTask)]
@@ -120,7 +121,6 @@ class OfflineRLConfig(BudgetedConfig):
             if getattr(self, name) is not None:
                 at_least(self, 1, name)
         at_least(self, 0, "seed", "eval_seed")
-        one_of(self, "logger", ("csv", "tensorboard", "wandb"))
         require(self, re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is not None,
                  "device", "'auto', 'cpu', 'cuda' or 'cuda:N'")
         # PLAYGROUND's agent state is (x, y, vx, vy): no end effector to be relative to.

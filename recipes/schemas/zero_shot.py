@@ -14,10 +14,12 @@ from ceeus_torchrl.evaluation.episodes import TaskSpec
 from ceeus_torchrl.sections import (
     ENV_SECTIONS,
     at_least,
+    check_choices,
+    choices,
     one_of,
     require,
 )
-from ceeus_torchrl.tasks import get_task, task_names
+from ceeus_torchrl.tasks import Task, get_task, task_names
 from schemas.common import RecipeConfig, node_of, schema
 
 
@@ -35,11 +37,19 @@ class TaskSection:
     success_form: str = "paper"
 
     def __post_init__(self) -> None:
-        task = get_task(self.env, self.name)
-        one_of(self, "reward_form", task.reward_forms)
-        one_of(self, "success_form", task.success_forms)
+        self._definition = get_task(self.env, self.name)  # the one lookup of the run's task
+        one_of(self, "reward_form", self.definition.reward_forms)
+        one_of(self, "success_form", self.definition.success_forms)
         if self.episode_length is not None:
             at_least(self, 1, "episode_length")
+
+    @property
+    def definition(self) -> Task:
+        """The registry's :class:`~ceeus_torchrl.tasks.Task` of this section."""
+        return self._definition
+
+
+ZeroShotModel = choices("ZeroShotModel", ("learned", "ground_truth"), __name__)
 
 
 @dataclass
@@ -47,7 +57,7 @@ class ZeroShotConfig(RecipeConfig):
     """``zero_shot.py``: the task group sets the task, its planner, object count and seed."""
 
     # learned: the world model of checkpoint; ground_truth: the env's own simulator
-    model: str = "learned"
+    model: ZeroShotModel = "learned"
     checkpoint: str | None = None  # a free-play run directory or a checkpoint file
     env: str = "${task.env}"  # must be the task's env
     task: TaskSection = MISSING
@@ -58,13 +68,13 @@ class ZeroShotConfig(RecipeConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_choices(self)
         require(self, self.env == self.task.env, "env",
                  f"{self.task.env!r}, the env of task={self.task.name}")
         low, high = object_range(self.env)
         require(self, low <= self.num_objects <= high, "num_objects",
                  f"in {low}..{high}" if low < high else f"{low} in {self.env}")
         at_least(self, 1, "episodes")
-        one_of(self, "model", ("learned", "ground_truth"))
         if self.model == "learned":
             require(self, self.checkpoint is not None, "checkpoint",
                      "given (checkpoint=RUN_DIR, a checkpoint file or pretrained:NAME) "
@@ -72,7 +82,8 @@ class ZeroShotConfig(RecipeConfig):
         else:
             require(self, self.checkpoint is None, "checkpoint",
                      "unset with model=ground_truth (the simulator is the model)")
-            require(self.planner, self.planner.matmul_dtype == "float32", "matmul_dtype",
+            require(self.planner_options, self.planner_options.matmul_dtype == "float32",
+                     "matmul_dtype",
                      "float32 with model=ground_truth (the simulator has no GEMMs)")
 
     def task_spec(self) -> TaskSpec:

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 from ceeus_torchrl import envs, evaluation  # noqa: E402
 
 # A tiny planner and short episodes: the mechanics, not the success rates.
-TINY = ["planner.compile=false", "planner.planning_horizon=4", "planner.num_samples=8",
+TINY = ["planner_options.compile=false", "planner.planning_horizon=4", "planner.num_samples=8",
         "planner.num_elites=2", "planner.iterations=1", "episode_length=6", "workers=1"]
 
 

@@ -57,7 +57,7 @@ def test_zero_shot_runs_the_pretrained_model(tmp_path: Path):
     proc = subprocess.run(
         [sys.executable, str(ROOT / "recipes" / "zero_shot.py"), "env=playground", "task=push",
          "checkpoint=pretrained:playground", "episodes=2", "task.episode_length=8",
-         "planner.compile=false", "planner.num_samples=8", "planner.num_elites=2",
+         "planner_options.compile=false", "planner.num_samples=8", "planner.num_elites=2",
          "planner.iterations=1", f"output_dir={tmp_path}"],
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
         timeout=600)

@@ -66,26 +66,6 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
 
 
 @pytest.mark.slow
-def test_resume_keeps_the_runs_settings(playground_run: Path):
-    # No need to retype the run's overrides: the finished run is simply complete.
-    run_recipe("cee_us.py", f"output_dir={playground_run}")
-    assert load_state(playground_run / "resume" / "state.pt")["iteration"] == 2
-    # Re-running the run's own command line (group options included) resumes it too...
-    free_play(playground_run, "playground")
-    # ...but a group option that changes the run's settings is refused, naming them.
-    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "env=playground",
-                      "budget=paper", check=False)
-    assert proc.returncode != 0 and "env.iterations: the run has 2" in proc.stderr
-    # Changing a setting of the run is refused, naming it.
-    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "seed=3",
-                      "planner.num_samples=8", check=False)
-    assert proc.returncode != 0
-    assert "seed" in proc.stderr and "planner.num_samples" in proc.stderr
-    proc = run_recipe("cee_us.py", f"output_dir={playground_run}", "resume=false", check=False)
-    assert proc.returncode != 0 and "already holds a run" in proc.stderr
-
-
-@pytest.mark.slow
 def test_tensorboard_logger_and_multirun(tmp_path: Path):
     pytest.importorskip("tensorboard")
     sweep = tmp_path / "sweep"
@@ -154,7 +134,7 @@ def test_free_play_and_zero_shot_robodesk(tmp_path: Path):
     out = tmp_path / "zs"
     run_recipe("zero_shot.py", "task=push_green", f"checkpoint={run}", "episodes=1",
                "task.episode_length=2", "planner.planning_horizon=3",
-               "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
+               "planner.num_samples=8", "planner.num_elites=2", "planner_options.compile=false",
                f"output_dir={out}")
     result = json.loads((out / "results.json").read_text())
     assert (result["task"], result["num_objects"], result["episodes"]) == ("push_green", 8, 1)
@@ -163,7 +143,7 @@ def test_free_play_and_zero_shot_robodesk(tmp_path: Path):
     out = tmp_path / "eval"
     evaluate("evaluate.py", f"runs=[{run}]", f"tasks=[{','.join(tasks)}]", "iterations=[2]",
              "episodes=1", "episode_length=2", "planner.planning_horizon=3",
-             "planner.num_samples=8", "planner.num_elites=2", "planner.compile=false",
+             "planner.num_samples=8", "planner.num_elites=2", "planner_options.compile=false",
              f"output_dir={out}")
     table = (out / "results.md").read_text()
     assert all(task in table for task in tasks), table
@@ -277,63 +257,28 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2]
 
 
-def test_bad_config_values_fail_at_start_up(tmp_path: Path):
-    """Unknown keys, wrong types and out-of-range values stop the recipe, naming the key."""
-    cases = {
-        "+planner.typo=1": "planner.typo",  # Hydra's +key= adds keys even to typed nodes
-        "planner.init_std=abc": "planner.init_std",  # refused by OmegaConf
-        "planner.horizon=10": "planner.horizon",  # misspelled key, refused by Hydra
-        "planner.num_elites=500": "planner.num_elites",  # ICEMConfig.__post_init__
-        "model.ensemble_size=1": "model.ensemble_size",
-        "env.num_envs=3": "env.num_envs",  # smoke: 2 episodes per iteration
-        "collector=multisync collector.workers=4": "collector.workers",
-    }
-    for override, named in cases.items():
-        proc = run_recipe("cee_us.py", "env=playground", "budget=smoke",
-                          f"output_dir={tmp_path / 'bad'}", *override.split(), check=False)
-        assert proc.returncode != 0, override
-        assert named in proc.stderr, (override, proc.stderr[-2000:])
-    assert not (tmp_path / "bad" / "config.yaml").exists()
-
-
-def test_unknown_env_group_option_is_refused(tmp_path: Path):
-    proc = run_recipe("cee_us.py", "env=playgrond", f"output_dir={tmp_path}", check=False)
-    assert proc.returncode != 0 and "playground" in proc.stderr
-
-
-def test_zero_shot_without_checkpoint_names_it(tmp_path: Path):
-    proc = run_recipe("zero_shot.py", "env=playground", "task=push",
-                      f"output_dir={tmp_path}", check=False)
-    assert proc.returncode != 0 and "checkpoint=" in proc.stderr
-
-
-def test_corrupt_checkpoint_gives_clear_error(tmp_path: Path):
+def test_command_line_errors_are_one_line(tmp_path: Path):
+    """What Hydra cannot compose and what the recipe refuses both exit 1 with one line
+    (the in-process checks of every such error are in tests/integration/test_recipe_errors.py)."""
+    proc = run_recipe("cee_us.py", "env=playgrond", f"output_dir={tmp_path / 'a'}", check=False)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        "config error: env=playgrond: no such option (options: construction, playground, "
+        "robodesk)"], proc.stderr
     bad = tmp_path / "model.pt"
     bad.write_bytes(b"not a checkpoint")
     proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
                       f"output_dir={tmp_path / 'zs'}", check=False)
-    assert proc.returncode != 0 and "is truncated or corrupt" in proc.stderr
-    assert "Traceback" not in proc.stderr  # one clear line, no stack trace
-
-    run = tmp_path / "run"
-    (run / "resume" / "buffer").mkdir(parents=True)
-    (run / "resume" / "state.pt").write_bytes(b"\x00garbage")
-    proc = run_recipe("cee_us.py", "env=playground", "budget=smoke", f"output_dir={run}",
-                      check=False)
-    assert proc.returncode != 0 and "corrupt" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.returncode == 1 and "is truncated or corrupt" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "zs").exists()
 
 
 @pytest.mark.slow
 def test_free_play_with_compiled_bfloat16_planner(tmp_path: Path):
     """The compiled planner (smoke turns it off) with bf16 GEMMs runs through the Collector."""
     run = tmp_path / "run"
-    free_play(run, "playground", "env.iterations=1", "planner.compile=true",
-              "planner.matmul_dtype=bfloat16")
+    free_play(run, "playground", "env.iterations=1", "planner_options.compile=true",
+              "planner_options.matmul_dtype=bfloat16")
     assert (run / "checkpoints" / "model_latest.pt").is_file()
-    bad = run_recipe("cee_us.py", "env=playground", "budget=smoke", "planner.matmul_dtype=fp8",
-                     f"output_dir={tmp_path / 'bad'}", check=False)
-    assert bad.returncode != 0 and "planner.matmul_dtype" in bad.stderr + bad.stdout
 
 
 if __name__ == "__main__":

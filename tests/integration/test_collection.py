@@ -45,7 +45,7 @@ def _parts(cfg: free_play_schema.FreePlayConfig, num_envs: int):
                                          **cfg.env.env_kwargs())
     model = builders.make_world_model(cfg.model, env)
     reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
-    planner = builders.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed,
+    planner = builders.make_planner(cfg.planner, env, model, reward, seed=cfg.seed,
                                  compile=False, matmul_dtype="float32")
     return env, model, reward, planner, collection.PlanningPolicy(planner, model, reward)
 
@@ -88,7 +88,7 @@ def test_batched_planner_gives_env_i_the_actions_of_a_planner_seeded_seed_plus_i
     cfg = _cfg("planner.iterations=2")
     env, model, reward, planner, _ = _parts(cfg, num_envs=2)
     td = env.reset()
-    alone = [builders.make_planner(cfg.planner.icem(), env, model, reward, seed=cfg.seed + i,
+    alone = [builders.make_planner(cfg.planner, env, model, reward, seed=cfg.seed + i,
                                 compile=False, matmul_dtype="float32") for i in range(2)]
     for _step in range(3):  # warm starts (the kept mean) included
         actions = planner(td.clone())["action"]

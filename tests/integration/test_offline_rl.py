@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import functools
 import json
+import logging
 import os
 import signal
 from pathlib import Path
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import run_recipe as _run_recipe
+from helpers import start_in_process
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
@@ -239,7 +239,13 @@ def test_evaluation_scores_the_last_step_and_replays_the_same_episodes():
 # ------------------------------------------------------------- the recipe
 
 
-run_recipe = functools.partial(_run_recipe, threads=1)
+def run_recipe(script: str, *overrides: str, check: bool = True) -> str | int | None:
+    """``recipes/<script>`` in this process as its command line runs it, at one thread:
+    ``None`` on success, else the exit status or its one-line message."""
+    out = start_in_process(script, *overrides, "num_threads=1")
+    if check:
+        assert out is None, out
+    return out
 
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -274,7 +280,8 @@ def run_in_process(run_dir: Path, *overrides: str) -> int | None:
 
 
 @pytest.mark.slow
-def test_offline_rl_trains_every_task_on_every_dataset_and_writes_the_table(playground_data, tmp_path):
+def test_offline_rl_trains_every_task_on_every_dataset_and_writes_the_table(playground_data, tmp_path,
+                                                                           caplog):
     cee_us, random_run = playground_data
     out = tmp_path / "orl"
     run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent,move_object]",
@@ -306,13 +313,14 @@ def test_offline_rl_trains_every_task_on_every_dataset_and_writes_the_table(play
              .read_text().splitlines()]
     assert steps == [20, 40]
     # Done work is skipped; other settings in the same directory are refused.
-    again = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent,move_object]",
+    with caplog.at_level(logging.INFO):
+        run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent,move_object]",
                    f"datasets=[{cee_us},{random_run}]", *TINY, f"output_dir={out}")
-    assert "done before" in again.stdout + again.stderr
+    assert "done before" in caplog.text
     refused = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent,move_object]",
-                     f"datasets=[{cee_us},{random_run}]", *TINY, "cql.gamma=0.9",
-                     f"output_dir={out}", check=False)
-    assert refused.returncode != 0 and "cql.gamma" in refused.stderr + refused.stdout
+                         f"datasets=[{cee_us},{random_run}]", *TINY, "cql.gamma=0.9",
+                         f"output_dir={out}", check=False)
+    assert isinstance(refused, str) and "cql.gamma" in refused
 
 
 @pytest.mark.slow
@@ -365,18 +373,17 @@ def test_offline_rl_refuses_bad_datasets_in_one_line(playground_data, tmp_path):
     cee_us, _ = playground_data
     wrong_env = run_recipe("offline_rl.py", "env=construction", "tasks=[reach_ee]", f"datasets=[{cee_us}]",
                        *TINY, f"output_dir={tmp_path / 'a'}", check=False)
-    assert wrong_env.returncode != 0
-    assert "is a playground run, not env=construction" in wrong_env.stderr + wrong_env.stdout
+    assert "is a playground run, not env=construction" in wrong_env
     missing = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent]",
                      f"datasets=[{tmp_path / 'nothing'}]", *TINY, f"output_dir={tmp_path / 'b'}",
                      check=False)
-    assert missing.returncode != 0 and "holds no free-play run" in missing.stderr + missing.stdout
+    assert "holds no free-play run" in missing
     too_many = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent]", f"datasets=[{cee_us}]",
                       "transitions=41", *TINY, f"output_dir={tmp_path / 'c'}", check=False)
-    assert "holds only 40 transitions" in too_many.stderr + too_many.stdout
+    assert "holds only 40 transitions" in too_many
     task = run_recipe("offline_rl.py", "env=playground", "tasks=[push]", f"datasets=[{cee_us}]", *TINY,
                   f"output_dir={tmp_path / 'd'}", check=False)
-    assert "tasks" in task.stderr and "reach_agent, move_object" in task.stderr
+    assert "tasks" in task and "reach_agent, move_object" in task
     assert not any((tmp_path / name).exists() for name in "abcd")  # nothing left on disk
 
 
@@ -442,7 +449,7 @@ def test_offline_rl_settings_reach_the_run(playground_data, tmp_path):
     refused = run_recipe("offline_rl.py", "env=playground", "tasks=[reach_agent]",
                          f"datasets=[{cee_us}]", "relative_positions=true", *TINY,
                          f"output_dir={tmp_path / 'x'}", check=False)
-    assert refused.returncode != 0 and "relative_positions" in refused.stderr
+    assert "relative_positions" in refused
     # A dataset that grew since the run started (its free play went on) is refused on resume.
     record = json.loads((out / "datasets.json").read_text())
     record["datasets"][str(cee_us)] += 40
@@ -451,4 +458,4 @@ def test_offline_rl_settings_reach_the_run(playground_data, tmp_path):
             "labels=[mine,theirs]", "transitions=30", "her.strategy=none", "steps=200",
             "eval_every=20", "patience=1", *TINY, f"output_dir={out}")
     grown = run_recipe("offline_rl.py", *args, check=False)
-    assert grown.returncode != 0 and "datasets have changed" in grown.stderr
+    assert "datasets have changed" in grown

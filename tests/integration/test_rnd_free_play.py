@@ -77,7 +77,7 @@ def test_workers_plan_with_the_trainers_rnd_weights():
     model = builders.make_world_model(cfg.model, env)
     reward = builders.make_intrinsic_reward(cfg.intrinsic_reward, model, env)
     reward.obs_rms.update(torch.randn(50, reward.obs_rms.mean.shape[-1]))  # not the initial stats
-    planner = builders.make_planner(cfg.planner.icem(), env, model, reward, seed=0, compile=False,
+    planner = builders.make_planner(cfg.planner, env, model, reward, seed=0, compile=False,
                                  matmul_dtype="float32")
     policy = collection.PlanningPolicy(planner, model, reward)
     specs = worker_specs_of(cfg, env, policy, seed=0)

@@ -26,18 +26,13 @@ ZERO_SHOT_TASKS = [(env, name) for env in ("playground", "construction")
                    for name in task_names(env) if name != "free_play"]
 
 
-def _planner(section) -> dict:
-    fields = dataclasses.asdict(section)
-    assert (fields.pop("compile"), fields.pop("matmul_dtype")) == (True, "float32")
-    return fields
-
-
 # ------------------------------------------------- paper and original values
 @pytest.mark.parametrize("env", ["playground", "construction"])
 def test_free_play_defaults_come_from_the_registry(env):
     cfg = load_config("cee_us", f"env={env}")
     task = get_task(env, "free_play")
-    assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
+    assert dataclasses.asdict(cfg.planner) == dataclasses.asdict(task.planner_config())
+    assert (cfg.planner_options.compile, cfg.planner_options.matmul_dtype) == (True, "float32")
     assert cfg.env.episode_length == task.episode_length(task.num_objects)
     assert cfg.env.episodes_per_iteration == task.episodes_per_iteration
     assert cfg.env.iterations == task.iterations
@@ -68,7 +63,7 @@ def test_free_play_defaults_are_the_published_runs(env, steps, episodes, iterati
     p = cfg.planner
     assert (p.planning_horizon, p.num_samples, p.num_elites, p.iterations) == (30, 128, 10, 3)
     assert (p.noise_beta, p.init_std, p.momentum) == (3.5, init_std, 0.1)
-    assert cfg.checkpoint_every == 25 and p.compile
+    assert cfg.checkpoint_every == 25 and cfg.planner_options.compile
 
 
 def test_free_play_wall_check_defaults_to_the_original():
@@ -131,14 +126,14 @@ def test_smoke_budget_shrinks_every_loop():
     cfg = load_config("cee_us", "env=playground", "budget=smoke")
     assert cfg.env.iterations <= 2 and cfg.env.episode_length <= 10
     assert cfg.planner.num_samples <= 16 and cfg.model.train.epochs <= 2
-    assert not cfg.planner.compile and not cfg.model.train.compile
+    assert not cfg.planner_options.compile and not cfg.model.train.compile
 
 
 @pytest.mark.parametrize("env,name", ZERO_SHOT_TASKS)
 def test_zero_shot_task_options_come_from_the_registry(env, name):
     cfg = load_config("zero_shot", f"env={env}", f"task={name}", "checkpoint=x")
     task = get_task(env, name)
-    assert _planner(cfg.planner) == dataclasses.asdict(task.planner_config())
+    assert dataclasses.asdict(cfg.planner) == dataclasses.asdict(task.planner_config())
     assert (cfg.env, cfg.task.env, cfg.task.name) == (env, env, name)
     assert (cfg.num_objects, cfg.seed) == (task.num_objects, task.eval_seed)
     assert cfg.task.episode_length is None  # the task's own rule for the object count
@@ -210,14 +205,14 @@ def test_paper_profile_takes_the_tasks_paper_values_unless_set():
     construction = get_task("construction", "free_play")
     resolved = _resolved("cee_us", construction, "planner.profile=paper")
     assert (resolved.profile, resolved.init_std) == ("paper", 0.5)  # Table S4 (D4)
-    assert _planner(resolved) == dataclasses.asdict(construction.planner_config("paper"))
+    assert dataclasses.asdict(resolved) == dataclasses.asdict(construction.planner_config("paper"))
     assert _resolved("cee_us", construction, "planner.profile=paper",
                      "planner.init_std=0.6").init_std == 0.6
     # The values budget=smoke changed are kept; the rest take the paper's.
     smoke = _resolved("cee_us", construction, "planner.profile=paper", "budget=smoke")
     assert (smoke.planning_horizon, smoke.num_samples, smoke.num_elites, smoke.init_std) == (
         5, 16, 4, 0.5)
-    assert (smoke.profile, smoke.compile) == ("paper", False)
+    assert smoke.profile == "paper"
     playground = _resolved("cee_us", get_task("playground", "free_play"), "env=playground",
                            "planner.profile=paper")
     assert playground.fraction_elites_reused == 0.3  # D23: Table S3's
@@ -250,7 +245,7 @@ def test_paper_profile_keeps_values_named_on_the_command_line_even_the_originals
      (["planner.init_std=0"], "planner.init_std"),
      (["planner.num_elites=500"], "planner.num_elites"),
      (["planner.momentum=1.5"], "planner.momentum"),
-     (["planner.matmul_dtype=fp8"], "planner.matmul_dtype"),
+     (["planner_options.matmul_dtype=fp8"], "planner_options.matmul_dtype"),
      (["planner.profile=paperr"], "planner.profile"),
      (["device=tpu"], "device"),
      (["model.ensemble_size=1"], "model.ensemble_size"),

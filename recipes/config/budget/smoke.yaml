@@ -4,8 +4,9 @@ env:
   episode_length: 10
   episodes_per_iteration: 2
   iterations: 2
-planner:
+planner_options:
   compile: false        # a tiny demo: not worth the 20-30 s compile
+planner:
   planning_horizon: 5
   num_samples: 16
   num_elites: 4
