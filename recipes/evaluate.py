@@ -98,7 +98,7 @@ def episodes_to_play(cfg: schema.EvaluateConfig) -> tuple[list, list, list]:
                              "env=playground, env=construction or env=robodesk")
         if len(envs) != 1:
             raise ValueError(f"runs: all runs (and env=) must be of one env, got {envs}")
-        specs = [evaluation.parse_task(envs[0], t, cfg.forms) for t in cfg.tasks]
+        specs = [evaluation.parse_task(envs[0], t, cfg.forms, cfg.counting) for t in cfg.tasks]
         for spec in specs:
             evaluation.task_planner(spec, cfg.planner_settings)
         episodes = evaluation.episodes_for(runs, specs, iterations=cfg.iterations,
@@ -114,18 +114,23 @@ def episodes_to_play(cfg: schema.EvaluateConfig) -> tuple[list, list, list]:
 
 
 def check_rows_fit(played: dict, episodes: list, results_file: Path) -> None:
-    """Refuse rows of the same episodes played with another length or other forms."""
+    """Refuse rows of the same episodes played with another length, other forms or
+    scored under another counting rule."""
     # A task's own defaults may have changed since (its episode length, its published
-    # forms): the rows record what they played.
+    # forms): the rows record what they played. Rows without a counting rule are older
+    # than the option and were scored in a row (consecutive).
     for e in episodes:
         row = played.get(e.key)
-        if row is not None and (row.get("steps"), row.get("reward_form"), row.get("success_form")) \
-                != (e.steps, e.spec.reward_form, e.spec.success_form):
+        if row is None:
+            continue
+        had = (row.get("steps"), row.get("reward_form"), row.get("success_form"),
+               row.get("counting", "consecutive"))
+        now = (e.steps, e.spec.reward_form, e.spec.success_form, e.spec.counting)
+        if had != now:
             raise ConfigError(
                 f"config error: {results_file} holds {e.spec.task}:{e.spec.num_objects} episodes "
-                f"of {row.get('steps')} steps with the {row.get('reward_form')}/"
-                f"{row.get('success_form')} forms, not {e.steps} steps with "
-                f"{e.spec.reward_form}/{e.spec.success_form}; choose another output_dir")
+                f"of {had[0]} steps, {had[1]}/{had[2]} forms, counting={had[3]}, not {now[0]} "
+                f"steps, {now[1]}/{now[2]}, counting={now[3]}; choose another output_dir")
 
 
 def evaluate(raw: DictConfig, out_dir: Path) -> None:
@@ -179,7 +184,7 @@ def evaluate(raw: DictConfig, out_dir: Path) -> None:
     (out_dir / "results.json").write_text(json.dumps(
         {"settings": settings, "runs": runs, "tasks": [vars(s) for s in specs], **summary,
          "interaction": interaction}, indent=2))
-    table = evaluation.markdown_table(summary)
+    table = evaluation.markdown_table(summary, cfg.counting)
     evaluation.plot_curves(summary, out_dir / "success_curves.png")
     if interaction:  # the runs' own free-play interaction metrics, beside their success
         table += "\n" + evaluation.interaction_table(interaction)

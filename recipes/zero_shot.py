@@ -111,7 +111,7 @@ def write_results(cfg: schema.ZeroShotConfig, task, method: str, checkpoint: str
         "success_form": cfg.task.success_form, "planner_profile": cfg.planner.profile,
         "model": method, "checkpoint": checkpoint, "checkpoint_iteration": iteration,
         "episodes": len(scores), "seeds": [e.seed for e in episodes],
-        "scoring": task.scoring, "success_mean": mean, "success_stderr": stderr,
+        "scoring": task.scoring, "counting": cfg.task.counting, "success_mean": mean, "success_stderr": stderr,
         "scores": scores,
     }
     (out_dir / "results.json").write_text(json.dumps(result, indent=2))
@@ -120,6 +120,7 @@ def write_results(cfg: schema.ZeroShotConfig, task, method: str, checkpoint: str
         "|---|---|---|---|---|---|\n"
         f"| {cfg.env} | {cfg.task.name} | {cfg.num_objects} | {method} "
         f"| {len(scores)} | {mean:.3f} ± {stderr:.3f} |\n"
+        f"\nScoring: {task.scoring}; {evaluation.COUNTING_RULES[cfg.task.counting]}.\n"
     )
     (out_dir / "results.md").write_text(table)
     print(table)

@@ -186,9 +186,9 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
     The task (a :class:`~ceeus_torchrl.tasks.Task` of the registry) supplies
     the goal sampler, the reward and the success; this class evaluates them
     at every step on the real state, with the task's set-up constants and the
-    state context of the state before the step (e.g. Stacking's "next block"),
-    and, for tasks with ``sustained_success``, reports success only once it
-    has held on more than ``stable_steps`` consecutive steps.
+    state context of the state before the step (e.g. Stacking's "next block").
+    The success is the step's own; how long it must hold for an episode to
+    count is the scoring's business (:func:`~ceeus_torchrl.metrics.episode_score`).
 
     Subclasses set ``agent_dim``, ``object_dim``, ``static_dim`` and
     ``action_dim``, build ``self.model`` / ``self.data`` before calling
@@ -205,8 +205,6 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         device: device of the returned tensors.
         reward_form: one of ``task.reward_forms``.
         success_form: one of ``task.success_forms``.
-        stable_steps: for sustained-success tasks, the consecutive steps
-            success must have held for (the original's ``stable_T`` = 5).
         observe_sim_state: add the simulator's full state (``"sim_state"``,
             :data:`~ceeus_torchrl.keys.SIM_STATE`) to every observation, for
             planning with the simulator itself as the world model
@@ -234,7 +232,6 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         device: torch.device | str | None = None,
         reward_form: str = "paper",
         success_form: str = "paper",
-        stable_steps: int = 5,
         observe_sim_state: bool = False,
     ) -> None:
         name = type(self).__name__
@@ -248,8 +245,6 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
                 f"{name}: unknown success_form {success_form!r} for {task.name}; "
                 f"valid: {', '.join(task.success_forms)}"
             )
-        if int(stable_steps) < 0:
-            raise ValueError(f"{name}: stable_steps must be >= 0, got {stable_steps}")
         if max_episode_steps is None:
             max_episode_steps = task.episode_length(int(num_objects))
         if int(max_episode_steps) < 1:
@@ -260,9 +255,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         self.goal_dim = task.goal_dim
         self.reward_form = reward_form
         self.success_form = success_form
-        self.stable_steps = int(stable_steps)
         self.observe_sim_state = bool(observe_sim_state)
-        self.stable_count = 0
         self._task_constants: dict = {}
         self._task_context: dict = {}
         self._goal: np.ndarray | None = None
@@ -300,11 +293,9 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         """Recompute the task's bookkeeping from the current simulator state.
 
         Refreshes the task's set-up constants and its state context (the
-        next step's, e.g. Stacking's "next block to stack") and zeroes
-        :attr:`stable_count`. Reset calls it; call it yourself after writing a
-        state into ``env.data``.
+        next step's, e.g. Stacking's "next block to stack"). Reset calls it; call
+        it yourself after writing a state into ``env.data``.
         """
-        self.stable_count = 0
         self._task_constants = self.task_def.constants(self)
         obs = self._observation_tensors()
         self._task_context = self.task_def.state_context(
@@ -321,9 +312,6 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         )
         success = float(task.success(agent, objects, goal, form=self.success_form))
         self._task_context = task.state_context(agent, objects, goal)
-        if task.sustained_success:
-            self.stable_count = self.stable_count + 1 if success >= 1.0 else 0
-            success = 1.0 if self.stable_count > self.stable_steps else 0.0
         return float(reward), success
 
     # ------------------------------------------------------------------ specs
@@ -439,7 +427,7 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         td, tensors = self._observation_td()
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
         success = torch.zeros(1, device=self.device)
-        if self.goal_dim and not self.task_def.sustained_success:
+        if self.goal_dim:
             # The initial state may already be (partly) solved.
             success = self.task_def.success(
                 tensors["agent"], tensors["objects"], tensors["goal"], form=self.success_form

@@ -119,11 +119,10 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
     imagined states) evaluated at the new state, with the task's state context
     of the state *before* the step (Stacking's "next block to stack" is the
     count of blocks solved at the planner's current real state).
-    ``("next", "success")`` is the task's solved fraction at the new state.
-    For sustained-success tasks (stacking) it is binary: 1.0 once the task's
-    success has held on more than ``stable_steps`` consecutive steps (the count
-    includes the current step; ``stable_steps=0`` gives the instantaneous
-    check), else 0.0. The count is :attr:`stable_count`.
+    ``("next", "success")`` is the task's solved fraction at the new state
+    (stacking: 1.0 while the whole tower is in place); how long it must hold
+    for an episode to count is the task's ``scoring``
+    (:func:`~ceeus_torchrl.metrics.episode_score`, docs/deviations.md D15).
 
     Args:
         num_blocks: number of blocks, 1 to 8.
@@ -134,8 +133,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             planning costs, negated; only Throwing differs, docs/deviations.md D16).
         success_form: one of the task's ``success_forms`` (the built-in
             CONSTRUCTION tasks have only ``"paper"``).
-        stable_steps: stacking success needs all blocks in place on more than
-            this many consecutive steps (the original's ``stable_T`` = 5).
         disable_base_contacts: remove the meaningless robot-base/table contacts
             (default: kept, as in the original, docs/deviations.md D28).
         backend: ``"fetch"`` (the gymnasium-robotics Fetch robot) or
@@ -153,7 +150,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             original's ``initial_gripper_xpos``; the reset gripper position).
         height_offset: z of a block resting on the table (block 0 after the
             setup, about 0.4246).
-        stable_count: consecutive steps with all blocks in place (stacking).
         xml: the generated scene MJCF (with the overview camera's final pose).
 
     Rendering: :meth:`render` shows the ``"overview"`` camera by default, 640 x 480.
@@ -187,7 +183,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         max_episode_steps: int | None = None,
         reward_form: str = "paper",
         success_form: str = "paper",
-        stable_steps: int = 5,
         disable_base_contacts: bool = False,
         backend: str = "fetch",
         device: torch.device | str | None = None,
@@ -220,7 +215,6 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
             device=device,
             reward_form=reward_form,
             success_form=success_form,
-            stable_steps=stable_steps,
             observe_sim_state=observe_sim_state,
         )
         self.backend = backend

@@ -203,7 +203,6 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
             device=device,
             reward_form=reward_form,
             success_form=success_form,
-            stable_steps=0,
             observe_sim_state=observe_sim_state,
         )
         self.n_substeps = N_SUBSTEPS

@@ -28,6 +28,7 @@ from ceeus_torchrl.evaluation.episodes import (
     task_planner,
 )
 from ceeus_torchrl.evaluation.summary import (
+    COUNTING_RULES,
     final_entries,
     interaction_history,
     interaction_summary,
@@ -39,6 +40,7 @@ from ceeus_torchrl.evaluation.summary import (
 )
 
 __all__ = [
+    "COUNTING_RULES",
     "DO_NOTHING",
     "DO_NOTHING_METHOD",
     "GROUND_TRUTH",

@@ -31,18 +31,26 @@ from ceeus_torchrl.envs.factory import make_env, object_kwargs, object_range
 from ceeus_torchrl.metrics import episode_score, score_is_final
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.runs.methods import method_name
-from ceeus_torchrl.tasks import get_task
+from ceeus_torchrl.tasks import Task, get_task
 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """A zero-shot task to play: its env, name, object count, reward and success forms."""
+    """A zero-shot task to play: its env, name, object count, reward and success forms,
+    and how often a success must occur to count (``counting``: ``total``, the
+    original's evaluation, or ``consecutive``; :func:`~ceeus_torchrl.metrics.episode_score`)."""
 
     env: str
     task: str
     num_objects: int
     reward_form: str
     success_form: str
+    counting: str = "total"
+
+    @property
+    def definition(self) -> Task:
+        """The registry's :class:`~ceeus_torchrl.tasks.Task` of this spec."""
+        return get_task(self.env, self.task)
 
     def env_kwargs(self) -> dict[str, Any]:
         """The env constructor's object, reward and success arguments."""
@@ -215,7 +223,7 @@ class EpisodeWorker:
         if isinstance(planner, torch.nn.Module):  # not the do-nothing policy
             planner.set_seed(episode.seed)
             planner.reset_plan()
-        scoring = get_task(episode.spec.env, episode.spec.task).scoring
+        scoring, counting = episode.spec.definition.scoring, episode.spec.counting
         successes = []
         with torch.no_grad():
             td = env.reset()
@@ -226,10 +234,10 @@ class EpisodeWorker:
                     callback(env, td)
                 # A max or sustained score of 1.0 is the episode's score whatever follows:
                 # the rest of the episode is not played (the same score, sooner).
-                if score_is_final(torch.stack(successes), scoring):
+                if score_is_final(torch.stack(successes), scoring, counting=counting):
                     break
                 td = step_mdp(td)
-        score = episode_score(torch.stack(successes), scoring).item()
+        score = episode_score(torch.stack(successes), scoring, counting=counting).item()
         return {**result_identity(episode), "score": score, "steps_played": len(successes)}
 
     def play_many(self, episodes: Sequence[Episode]) -> list[dict[str, Any]]:
@@ -250,7 +258,7 @@ def task_planner(spec: TaskSpec, settings: Mapping[str, Any]) -> ICEMConfig:
     ``Task.planner_config``); the other entries override single fields.
     Raises ``ValueError`` naming a bad field.
     """
-    return get_task(spec.env, spec.task).planner_config(**settings)
+    return spec.definition.planner_config(**settings)
 
 
 def result_identity(episode: Episode) -> dict[str, Any]:
@@ -303,7 +311,7 @@ def describe_run(spec: str) -> dict[str, Any]:
     return {**run, "env": extra.get("env"), "fixed_objects": config.get("num_objects")}
 
 
-def parse_task(env: str, text: str, forms: str) -> TaskSpec:
+def parse_task(env: str, text: str, forms: str, counting: str = "total") -> TaskSpec:
     """``push`` or ``push:6`` as a :class:`TaskSpec` (``forms``: ``published`` or ``paper``)."""
     name, _, count = text.partition(":")
     task = get_task(env, name)  # ValueError naming the task and the valid ones
@@ -317,7 +325,7 @@ def parse_task(env: str, text: str, forms: str) -> TaskSpec:
     published = forms == "published"
     return TaskSpec(env, name, n,
                     task.published_reward_form if published else "paper",
-                    task.published_success_form if published else "paper")
+                    task.published_success_form if published else "paper", counting)
 
 
 def episodes_for(runs: Iterable[Mapping[str, Any]], specs: Sequence[TaskSpec], *,
@@ -339,7 +347,7 @@ def episodes_for(runs: Iterable[Mapping[str, Any]], specs: Sequence[TaskSpec], *
             chosen = {i: chosen[i] for i in iterations}
         for iteration, file in sorted(chosen.items(), key=lambda kv: kv[0] or 0):
             for spec in specs_run:
-                task = get_task(spec.env, spec.task)
+                task = spec.definition
                 base = task.eval_seed if seed is None else seed
                 steps = episode_length or task.episode_length(spec.num_objects)
                 out += [Episode(file, run["method"], run["run"], run["seed"], iteration, spec,

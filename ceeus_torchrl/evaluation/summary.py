@@ -52,8 +52,18 @@ def final_entries(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
     return list(last.values())
 
 
-def markdown_table(summary: Mapping[str, Any]) -> str:
-    """A Table S5/S6 layout: a row per task and object count, a column per method."""
+COUNTING_RULES = {
+    "total": "a pick & place count (a full tower) counts when it occurs on more than 5 steps "
+             "in all, as the original's evaluation counts (counting=total)",
+    "consecutive": "a pick & place count (a full tower) counts when it holds on more than 5 "
+                   "consecutive steps (counting=consecutive)",
+}
+"""How the tables say which counting rule scored the episodes."""
+
+
+def markdown_table(summary: Mapping[str, Any], counting: str = "total") -> str:
+    """A Table S5/S6 layout: a row per task and object count, a column per method;
+    its note says the ``counting`` rule the episodes were scored with."""
     final = final_entries(summary)
     methods = sorted({e["method"] for e in final})
     rows = sorted({(e["task"], e["num_objects"]) for e in final})
@@ -74,7 +84,8 @@ def markdown_table(summary: Mapping[str, Any]) -> str:
         lines.append(f"| {task} | {n} | " + " | ".join(cells) + " |")
     lines += ["", "Success rate, mean ± standard error across seeds (free-play runs), episodes "
               "pooled within a seed; (seeds × episodes per seed, free-play iteration of the "
-              "checkpoint). † one seed: the standard error is over its episodes."]
+              "checkpoint). † one seed: the standard error is over its episodes. Scoring: "
+              f"{COUNTING_RULES[counting]}."]
     return "\n".join(lines) + "\n"
 
 

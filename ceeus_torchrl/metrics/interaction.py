@@ -94,7 +94,8 @@ def construction_interaction_metrics(
     A block is *moved* when a position coordinate changes by more than 3 mm in
     one step, *in the air* when its next centre is more than 2 cm above the
     resting height, and *flipped* when an Euler angle jumps by more than 45
-    degrees while the matching angular velocity x dt exceeds 1e-2 (the second
+    degrees while the matching angular velocity x dt of the state before the
+    step exceeds 1e-2 (the original's test, docs/deviations.md D52; the second
     condition rejects angle-wrap jumps).
 
     Args:
@@ -124,7 +125,7 @@ def construction_interaction_metrics(
     in_air = ((next_objects[..., 2] - height_offset) > CONSTRUCTION_AIR_THRESHOLD).any(-1)
     flipped = (
         (delta[..., 3:6].abs() > CONSTRUCTION_FLIP_ANGLE)
-        & (next_objects[..., 9:12].abs() > CONSTRUCTION_FLIP_ANGVEL)
+        & (objects[..., 9:12].abs() > CONSTRUCTION_FLIP_ANGVEL)
     ).any(-1).any(-1)
     return {
         "rel_one_object_time": _fraction(moved == 1),

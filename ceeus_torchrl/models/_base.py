@@ -427,14 +427,15 @@ class EnsembleWorldModel(TensorDictModule):
             env: ``"playground"``, ``"construction"`` or ``"robodesk"``.
             **overrides: any constructor argument; they replace the
                 environment's sizes (:data:`~ceeus_torchrl.models.ENV_DIMS`),
-                :attr:`preset_defaults` and the paper width
-                (``training_preset(env, kind).hidden``).
+                :attr:`preset_defaults` and the paper size
+                (``training_preset(env, kind).model_kwargs()``: width, and depth where
+                the env's model has its own).
 
         Returns:
             A freshly initialised model.
         """
-        hidden = training_preset(env, cls.net_class.kind).hidden
-        kwargs = {**ENV_DIMS[env], **cls.preset_defaults, "hidden": hidden}
+        size = training_preset(env, cls.net_class.kind).model_kwargs()
+        kwargs = {**ENV_DIMS[env], **cls.preset_defaults, **size}
         return cls(**{**kwargs, **overrides})
 
     @property

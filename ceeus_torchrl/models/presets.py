@@ -56,6 +56,8 @@ class TrainingPreset:
         normalizer_mode: ``"running"`` or ``"full_buffer"`` (see
             :class:`~ceeus_torchrl.models.EnsembleTrainer`).
         adam_eps: Adam epsilon.
+        num_layers: hidden layers, where the env's model differs from the
+            model kind's default (ROBODESK's MLP: 4); ``None`` otherwise.
 
     Examples:
         >>> preset = training_preset("construction", "gnn")
@@ -72,6 +74,7 @@ class TrainingPreset:
     epochs: int
     normalizer_mode: str
     adam_eps: float = 1e-4
+    num_layers: int | None = None
 
     def __post_init__(self) -> None:
         if self.normalizer_mode not in NORMALIZER_MODES:
@@ -84,15 +87,21 @@ class TrainingPreset:
         """The :class:`~ceeus_torchrl.models.EnsembleTrainer` keyword arguments.
 
         Returns:
-            Every field but ``hidden`` (which sizes the model, not the trainer).
+            Every field but ``hidden`` and ``num_layers`` (which size the model,
+            not the trainer).
 
         Examples:
             >>> training_preset("playground", "mlp").trainer_kwargs()["batch_size"]
             128
         """
         kwargs = dataclasses.asdict(self)
-        del kwargs["hidden"]
+        del kwargs["hidden"], kwargs["num_layers"]
         return kwargs
+
+    def model_kwargs(self) -> dict[str, int]:
+        """The model's size: ``hidden``, and ``num_layers`` where the preset sets it."""
+        return {"hidden": self.hidden,
+                **({} if self.num_layers is None else {"num_layers": self.num_layers})}
 
 
 _PRESETS = MappingProxyType(
@@ -116,14 +125,16 @@ _PRESETS = MappingProxyType(
     }
 )
 # ROBODESK: the original's robodesk/common/gnn_ensemble.yaml (width 256, batch 250,
-# 20 epochs, running normaliser; CONSTRUCTION's lr and decay); the MLP is still
-# CONSTRUCTION's (docs/deviations.md D48).
+# 20 epochs, running normaliser; CONSTRUCTION's lr and decay) and mlp_ensemble.yaml
+# (4 x 1024 SiLU on the flat observation, CONSTRUCTION's MLP training, running
+# normaliser; docs/deviations.md D48).
 _PRESETS = MappingProxyType({
     **_PRESETS,
     ("gnn", "robodesk"): dataclasses.replace(_PRESETS["gnn", "construction"], hidden=256,
                                              batch_size=250, epochs=20,
                                              normalizer_mode="running"),
-    ("mlp", "robodesk"): _PRESETS["mlp", "construction"],
+    ("mlp", "robodesk"): dataclasses.replace(_PRESETS["mlp", "construction"], hidden=1024,
+                                             num_layers=4, normalizer_mode="running"),
 })
 
 

@@ -37,9 +37,9 @@ __all__ = [
     "unregister_task",
 ]
 
-EpisodeScoring = Literal["final", "sustained", "max"]
+EpisodeScoring = Literal["final", "sustained", "tower", "max"]
 """How an episode is scored (see :func:`ceeus_torchrl.metrics.episode_score`)."""
-SCORINGS: tuple[str, ...] = ("final", "sustained", "max")
+SCORINGS: tuple[str, ...] = ("final", "sustained", "tower", "max")
 
 ENVS: tuple[str, ...] = ("playground", "construction", "robodesk")
 
@@ -55,8 +55,6 @@ class Task:
         goal_dim: size of the per-object goal, 0 for none (free play).
         scoring: how :func:`~ceeus_torchrl.metrics.episode_score` scores an episode.
         eval_seed: seed of the zero-shot evaluation (the original's, where it set one).
-        sustained_success: success counts only once it held for more than the
-            env's ``stable_steps`` consecutive steps (stacking).
         reward_forms: the accepted ``form`` values of :meth:`reward` (the
             built-in tasks with a goal accept ``"original"`` too: the original
             code's cost, identical to the paper's reward where it does not differ).
@@ -81,7 +79,6 @@ class Task:
     goal_dim: ClassVar[int] = 0
     scoring: ClassVar[EpisodeScoring] = "final"
     eval_seed: ClassVar[int] = 0
-    sustained_success: ClassVar[bool] = False
     reward_forms: ClassVar[tuple[str, ...]] = ("paper",)
     success_forms: ClassVar[tuple[str, ...]] = ("paper",)
     planner: ClassVar[Mapping[str, Any]] = {}

@@ -1,8 +1,9 @@
 """CONSTRUCTION Pick & Place: every block to its own goal, one of them possibly in the air (Eq. S4).
 
 ``R = -Σ_i max(d_i, 0.025)``; success is the fraction of blocks within 0.05 m
-(δ_eval), and an episode scores the largest fraction held on more than five
-consecutive steps (docs/deviations.md D14). Goals: the first is near the gripper's start, in
+(δ_eval), and an episode scores the largest fraction that occurs on more than five
+steps in all (``scoring = "sustained"``, the original's evaluation; in a row with
+``counting="consecutive"``; docs/deviations.md D14). Goals: the first is near the gripper's start, in
 the air (0.1-0.45 m up) with probability 0.5; the others on the table, more
 than 0.071 m apart; then the first and last are swapped. The original turns
 shifted elites off here (docs/deviations.md D5).

@@ -5,8 +5,10 @@ the block numbered by the count of blocks solved at the current real state
 (goals are numbered from the table up), or the resting position (0, 0, 0)
 once all are solved. The original also drops the shaping at predicted states
 where more blocks are solved than at the real state (docs/deviations.md D17; on by default).
-Success is 1 only when every block is within 0.02 m of its goal on more than
-``stable_steps`` consecutive steps (docs/deviations.md D15); an episode scores its maximum.
+Success is 1 at a step where every block is within 0.02 m of its goal; an episode
+scores 1 when the full tower stood on more than 5 steps (``scoring = "tower"``: in all,
+counting steps complete together with the one before, the original's evaluation, or
+in a row with ``counting="consecutive"``; docs/deviations.md D15).
 """
 
 from __future__ import annotations
@@ -114,9 +116,8 @@ class Stack(Task):
     episode_steps = 600
     goal_dim = 3
     reward_forms = ("paper", "original")
-    scoring = "max"
+    scoring = "tower"
     eval_seed = 0  # the original leaves it unset
-    sustained_success = True
     goal_marker = "sphere"
     planner = {"use_mean_actions": False, "cost_along_trajectory": "best"}
 

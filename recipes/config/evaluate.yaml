@@ -1,5 +1,5 @@
 # Zero-shot evaluation of free-play runs: the paper's Tables S5/S6 and Fig. S10. The
-# schema is recipes/configs.py's EvaluateConfig; this file holds only the defaults list
+# schema is recipes/schemas/evaluate.py's EvaluateConfig; this file holds only the defaults list
 # and Hydra's settings. Give runs=[...] and tasks=[...] on the command line.
 defaults:
   - evaluate_schema

@@ -1,6 +1,6 @@
 # CEE-US zero-shot downstream tasks (extrinsic phase) with a trained ensemble. The
 # schema and one task option per registered task (its object count, episode length,
-# evaluation seed and the planner of Table S4) are generated in recipes/configs.py;
+# evaluation seed and the planner of Table S4) are generated in recipes/schemas/zero_shot.py;
 # this file holds only the defaults list and Hydra's settings.
 defaults:
   - zero_shot_schema

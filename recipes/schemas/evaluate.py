@@ -11,6 +11,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
+from ceeus_torchrl.metrics.success import COUNTINGS
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.sections import (
     PlannerOptions,
@@ -31,6 +32,7 @@ PlannerOverrides = dataclasses.make_dataclass(
         "which overrides it in every task.")},
 )
 Forms = choices("Forms", ("published", "paper"), __name__)
+Counting = choices("Counting", COUNTINGS, __name__)
 EnvName = choices("EnvName", ENVS, __name__)
 
 
@@ -46,7 +48,9 @@ class EvaluateConfig:
     of them). ``seed``: episode ``e`` uses seed ``seed + e`` (``None``: each
     task's evaluation seed). ``forms``: ``published`` (the reward and
     success forms behind the paper's numbers) or ``paper`` (its text).
-    ``workers``: parallel episode players; 1 (the default) plays in this
+    ``counting``: how often a success must occur for pick & place and stacking
+    episodes to count it: ``total`` (on more than 5 steps in all, the original's
+    evaluation) or ``consecutive`` (in a row). ``workers``: parallel episode players; 1 (the default) plays in this
     process, more run as Ray actors on ``ray.address`` (a local cluster by
     default), each with ``worker_threads`` torch threads. Not the default
     because Ray's own servers listen on every network interface.
@@ -60,6 +64,7 @@ class EvaluateConfig:
     episode_length: int | None = None  # None: each task's own (push: 500; 700 above 5 objects)
     seed: int | None = None
     forms: Forms = "published"
+    counting: Counting = "total"
     planner: Any = field(default_factory=PlannerOverrides)
     planner_options: PlannerOptions = field(default_factory=PlannerOptions)
     workers: int = 1

@@ -186,7 +186,7 @@ def register_free_play() -> None:
         for env in ENV_SECTIONS:
             preset = training_preset(env, kind)
             cs.store(group="model_preset", name=f"{env}_{kind}", package="model",
-                     node={"hidden": preset.hidden, "train": preset.trainer_kwargs()})
+                     node={**preset.model_kwargs(), "train": preset.trainer_kwargs()})
 
 
 # ------------------------------------------------------------ new and resumed runs

@@ -11,6 +11,7 @@ from omegaconf import MISSING
 
 from ceeus_torchrl.envs.factory import object_range
 from ceeus_torchrl.evaluation.episodes import TaskSpec
+from ceeus_torchrl.metrics.success import COUNTINGS
 from ceeus_torchrl.sections import (
     ENV_SECTIONS,
     at_least,
@@ -21,6 +22,8 @@ from ceeus_torchrl.sections import (
 )
 from ceeus_torchrl.tasks import Task, get_task, task_names
 from schemas.common import RecipeConfig, node_of, schema
+
+Counting = choices("Counting", COUNTINGS, __name__)
 
 
 @dataclass
@@ -35,8 +38,12 @@ class TaskSection:
     reward_form: str = "paper"
     # paper | original (push: the original's box check behind the published rates)
     success_form: str = "paper"
+    # total (a success counts on more than 5 steps in all: the original's evaluation) |
+    # consecutive (in a row); pick & place and stacking only
+    counting: Counting = "total"
 
     def __post_init__(self) -> None:
+        check_choices(self)
         self._definition = get_task(self.env, self.name)  # the one lookup of the run's task
         one_of(self, "reward_form", self.definition.reward_forms)
         one_of(self, "success_form", self.definition.success_forms)
@@ -89,7 +96,7 @@ class ZeroShotConfig(RecipeConfig):
     def task_spec(self) -> TaskSpec:
         """The task, object count and forms to play."""
         return TaskSpec(self.env, self.task.name, self.num_objects,
-                        self.task.reward_form, self.task.success_form)
+                        self.task.reward_form, self.task.success_form, self.task.counting)
 
 
 def register_zero_shot() -> None:

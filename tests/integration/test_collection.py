@@ -279,3 +279,29 @@ def test_worker_specs_carry_the_trainers_weights_and_one_thread():
     fingerprint = collection.weights_fingerprint
     assert fingerprint(policy.model, policy.reward) == fingerprint(model, reward)
     assert policy.planner._seed == 3 + cfg.env.num_envs
+
+
+class _Captured(Exception):
+    """Stops a free play once its collector's worker specs are seen."""
+
+
+def test_the_collector_settings_reach_every_worker(tmp_path: Path, monkeypatch):
+    """collector.worker_threads, the planner and its options, as FreePlay hands them on."""
+    from helpers import run_in_process
+
+    seen = {}
+
+    def capture(section, **kwargs):
+        seen["section"], seen["specs"] = section, kwargs["specs"]
+        raise _Captured
+
+    monkeypatch.setattr(collection, "make_collector", capture)
+    with pytest.raises(_Captured):
+        run_in_process(tmp_path / "run", "env.episodes_per_iteration=4", "collector=multisync",
+                       "collector.worker_threads=2", "planner.num_samples=12",
+                       "planner_options.matmul_dtype=bfloat16", "heldout_episodes=0")
+    specs = seen["specs"]
+    assert seen["section"].name == "multisync" and len(specs) == 2
+    assert [s.threads for s in specs] == [2, 2]
+    assert {s.planner.num_samples for s in specs} == {12}
+    assert {s.planner_options.matmul_dtype for s in specs} == {"bfloat16"}

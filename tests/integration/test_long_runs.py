@@ -165,3 +165,25 @@ def test_a_bad_config_leaves_nothing_on_disk(tmp_path):
     assert proc.stderr.strip().splitlines() == [
         "config error: env.num_blocks: ConstructionSection.num_blocks must be in 1..8, got -1"]
     assert not (tmp_path / "run").exists()
+
+
+def test_the_held_out_set_follows_heldout_seed_and_heldout_episodes(tmp_path: Path):
+    """FreePlay collects its held-out set with the run's heldout_seed and heldout_episodes."""
+    from helpers import load_config
+
+    from ceeus_torchrl.metrics import heldout_episodes
+
+    sets = []
+    for seed in (3, 4):
+        cfg = load_config("cee_us", *SMALL, "heldout_episodes=2", f"heldout_seed={seed}")
+        (tmp_path / f"run{seed}").mkdir()  # the recipe's run directory, made by Hydra
+        play = runs.FreePlay(cfg, tmp_path / f"run{seed}", torch.device("cpu"))
+        sets.append(play.heldout)
+        expected = heldout_episodes("playground", 2, seed, max_episode_steps=cfg.env.episode_length,
+                                    **cfg.env.env_kwargs())
+        assert play.heldout.shape == expected.shape and play.heldout.shape[0] == 2
+        assert torch.equal(play.heldout["next", "agent", "observation"],
+                           expected["next", "agent", "observation"])
+        play.close()
+    assert not torch.equal(sets[0]["next", "agent", "observation"],
+                           sets[1]["next", "agent", "observation"])

@@ -80,7 +80,7 @@ def test_a_resumed_run_keeps_its_settings(smoke_run: Path):
     assert start_in_process("cee_us.py", *args) is None
     # ...but a group option that changes the run's settings is refused, naming them.
     out = start_in_process("cee_us.py", *args, "budget=paper")
-    assert isinstance(out, str) and "env.iterations: the run has 3" in out, out
+    assert isinstance(out, str) and "env.episode_length: the run has 10" in out, out
     # Changing a setting of the run is refused, naming it.
     out = start_in_process("cee_us.py", f"output_dir={smoke_run}", "seed=3", "planner.num_samples=8")
     assert isinstance(out, str) and "seed" in out and "planner.num_samples" in out, out

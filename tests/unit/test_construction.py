@@ -30,6 +30,7 @@ from ceeus_torchrl.keys import (
     OBJECTS_OBS,
     OBJECTS_STATIC,
 )
+from ceeus_torchrl.metrics import episode_score
 from ceeus_torchrl.tasks import get_task, task_names
 from ceeus_torchrl.tasks.flip import flip_reward, flip_success
 from ceeus_torchrl.tasks.pick_and_place import (
@@ -455,8 +456,8 @@ def test_reward_functions_broadcast_over_leading_dims():
 
 
 # ------------------------------------------------ env success on built states
-def test_env_stack_success_needs_a_stable_tower():
-    """Env stack success needs the tower in place on more than stable_steps steps."""
+def test_env_stack_success_is_the_steps_own_and_the_episode_needs_a_stable_tower():
+    """The env reports the tower at each step; the episode scores 1 once it stood > 5 steps."""
     env = ConstructionEnv(num_blocks=2, task="stack", seed=1)
     env.reset()
     _set_blocks(env, env.goal)
@@ -465,14 +466,15 @@ def test_env_stack_success_needs_a_stable_tower():
         td = env.step(_act([0, 0, 0, 0]))
         succ.append(float(td["next", "success"]))
         rewards.append(float(td["next", "reward"]))
-    assert succ == [0.0] * 5 + [1.0] * 3
-    assert env.stable_count == 8
+    assert succ == [1.0] * 8
+    assert episode_score(torch.tensor(succ[:6]), "tower").item() == 0.0  # 5 held pairs
+    assert episode_score(torch.tensor(succ), "tower").item() == 1.0
     # All blocks in place since the first step: the reward has only the shaping term.
     assert all(-0.03 < r <= 0.0 for r in rewards)
     # Knock the top block away: success drops at once.
     _set_blocks(env, [env.goal[0], env.goal[0] + [0.1, 0.0, -0.05]])
     td = env.step(_act([0, 0, 0, 0]))
-    assert float(td["next", "success"]) == 0.0 and env.stable_count == 0
+    assert float(td["next", "success"]) == 0.0
 
 
 def test_env_stack_reward_uses_blocks_solved_before_the_step():
@@ -649,7 +651,6 @@ def test_render_headless():
         ({"num_blocks": None}, "1..8"),
         ({"task": "stack", "reward_form": "dense"}, "paper, original"),
         ({"backend": "mjx"}, "fetch, simple"),
-        ({"stable_steps": -1}, "stable_steps"),
         ({"max_episode_steps": 0}, "max_episode_steps"),
     ],
 )

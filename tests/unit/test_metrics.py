@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -13,6 +14,7 @@ from ceeus_torchrl.metrics import (
     episode_score,
     interaction_metrics,
     playground_interaction_metrics,
+    score_is_final,
 )
 from ceeus_torchrl.tasks import get_task
 
@@ -82,9 +84,10 @@ def test_construction_metrics():
     nxt[0, 0, 0] += 0.01  # one block pushed
     nxt[1, :2, 1] += 0.01  # two blocks pushed
     nxt[2, 0, 2] = h + 0.05  # lifted (also moved)
-    nxt[3, 1, 3] = math.pi / 2  # flipped, spinning
-    nxt[3, 1, 9] = 0.05
+    nxt[3, 1, 3] = math.pi / 2  # flipped, spinning at the step's start (the original's test)
+    objects[3, 1, 9] = 0.05
     nxt[4, 2, 4] = 2 * math.pi - 0.1  # angle wrap, no spin: not a flip
+    nxt[4, 2, 10] = 0.05  # spinning only after the step: not a flip either
     m = construction_interaction_metrics(_transitions(objects, nxt))
     assert m["rel_one_object_time"] == pytest.approx(2 / 5)
     assert m["rel_two_or_more_objects_time"] == pytest.approx(1 / 5)
@@ -105,18 +108,59 @@ def test_episode_scores():
     """final, sustained (more than stable_steps) and max episode scores."""
     placed_late = torch.tensor([0.0] * 4 + [0.5] * 2 + [1.0] * 6)
     flicker = torch.tensor([1.0, 0.5] * 6)
+    consecutive = functools.partial(episode_score, counting="consecutive")
     assert episode_score(placed_late, "sustained").item() == 1.0
-    assert episode_score(flicker, "sustained").item() == 0.5
+    assert consecutive(placed_late, "sustained").item() == 1.0
+    # All solved on 6 steps in all, never two in a row: the original counts it.
+    assert episode_score(flicker, "sustained").item() == 1.0
+    assert consecutive(flicker, "sustained").item() == 0.5
     assert episode_score(flicker, "final").item() == 0.5
     assert episode_score(flicker, "max").item() == 1.0
     batch = torch.stack([placed_late, flicker]).unsqueeze(-1)  # [2, T, 1]
-    assert episode_score(batch, "sustained").tolist() == [1.0, 0.5]
+    assert consecutive(batch, "sustained").tolist() == [1.0, 0.5]
+    assert episode_score(batch, "sustained").tolist() == [1.0, 1.0]
     # exactly 5 steps at a value is not "more than 5"
     five = torch.tensor([0.0] + [1.0] * 5)
     assert episode_score(five, "sustained").item() == 0.0
+    assert consecutive(five, "sustained").item() == 0.0
     assert episode_score(torch.cat([five, torch.zeros(1)]), "final").item() == 0.0
     with pytest.raises(ValueError, match="unknown scoring"):
         episode_score(flicker, "best")
+    with pytest.raises(ValueError, match="unknown counting"):
+        episode_score(flicker, "sustained", counting="mostly")
+
+
+def test_pick_and_place_counts_the_largest_exact_count_that_occurs_often_enough():
+    """The original: the largest exact solved count on more than 5 steps in all."""
+    consecutive = functools.partial(episode_score, counting="consecutive")
+    # Half solved on 3 steps, three quarters on 4: at least half held 7 steps in a row,
+    # but no exact count other than 0 occurs on more than 5 steps.
+    climbing = torch.tensor([0.5] * 3 + [0.75] * 4 + [0.0] * 10)
+    assert episode_score(climbing, "sustained").item() == 0.0
+    assert consecutive(climbing, "sustained").item() == 0.5
+    # Flickering between a half and a quarter, 6 steps each.
+    alternating = torch.tensor([0.5, 0.25] * 6)
+    assert episode_score(alternating, "sustained").item() == 0.5
+    assert consecutive(alternating, "sustained").item() == 0.25
+    assert episode_score(alternating, "sustained", stable_steps=6).item() == 0.0
+
+
+def test_stacking_counts_steps_with_the_tower_complete_now_and_a_step_before():
+    """The original: more than 5 steps whose tower is complete and was complete the step before."""
+    consecutive = functools.partial(episode_score, counting="consecutive")
+    one_step_flicker = torch.tensor([1.0, 0.0] * 10)  # never complete twice in a row
+    assert episode_score(one_step_flicker, "tower").item() == 0.0
+    pairs = torch.tensor([1.0, 1.0, 0.0] * 6)  # 6 held pairs in all, never 3 in a row
+    assert episode_score(pairs, "tower").item() == 1.0
+    assert consecutive(pairs, "tower").item() == 0.0
+    assert episode_score(pairs[:-3], "tower").item() == 0.0  # 5 pairs: not more than 5
+    standing = torch.tensor([0.0] + [1.0] * 6)  # complete 6 steps in a row: 5 held pairs
+    assert episode_score(standing, "tower").item() == 0.0
+    assert consecutive(standing, "tower").item() == 1.0
+    assert episode_score(torch.cat([standing, torch.ones(1)]), "tower").item() == 1.0
+    # A partial tower (half the blocks) never counts.
+    assert episode_score(torch.full((20,), 0.5), "tower").item() == 0.0
+    assert score_is_final(pairs, "tower") and not score_is_final(pairs[:-3], "tower")
 
 
 @pytest.mark.parametrize(
@@ -126,8 +170,8 @@ def test_episode_scores():
         ("construction", "throw", "final"),
         ("construction", "flip", "final"),
         ("construction", "pick_and_place", "sustained"),
-        ("construction", "stack", "max"),
-        ("construction", "multitower", "max"),
+        ("construction", "stack", "tower"),
+        ("construction", "multitower", "tower"),
     ],
 )
 def test_task_scoring_scores_episodes(env, task, scoring):
@@ -135,7 +179,7 @@ def test_task_scoring_scores_episodes(env, task, scoring):
     assert get_task(env, task).scoring == scoring
     # half held for 6 steps, all solved for one step, a quarter at the end
     episode = torch.tensor([0.0] + [0.5] * 6 + [1.0, 0.25])
-    expected = {"final": 0.25, "sustained": 0.5, "max": 1.0}[scoring]
+    expected = {"final": 0.25, "sustained": 0.5, "tower": 0.0, "max": 1.0}[scoring]
     score = episode_score(episode, get_task(env, task).scoring)
     assert score.item() == expected
 

@@ -812,3 +812,21 @@ def test_the_robodesk_gnn_trains_as_the_original():
     p = training_preset("robodesk", "gnn")
     assert (p.hidden, p.batch_size, p.epochs, p.normalizer_mode, p.lr, p.weight_decay) == (
         256, 250, 20, "running", 1e-5, 1e-3)
+
+
+def test_the_robodesk_mlp_is_the_originals():
+    """robodesk/common/mlp_ensemble.yaml: 4 x 1024 SiLU, lr 1e-4, decay 5e-5, batch 256,
+    50 epochs, running normaliser; the recipe's model_preset and MLPEnsemble.preset agree."""
+    from helpers import load_config
+
+    from ceeus_torchrl.models import MLPEnsemble, training_preset
+
+    p = training_preset("robodesk", "mlp")
+    assert (p.hidden, p.num_layers, p.lr, p.weight_decay, p.batch_size, p.epochs,
+            p.normalizer_mode) == (1024, 4, 1e-4, 5e-5, 256, 50, "running")
+    cfg = load_config("cee_us", "env=robodesk", "model=mlp")
+    assert (cfg.model.hidden, cfg.model.num_layers, cfg.model.train.batch_size) == (1024, 4, 256)
+    model = MLPEnsemble.preset("robodesk", ensemble_size=2)
+    assert (model.config["hidden"], model.config["num_layers"]) == (1024, 4)
+    assert training_preset("construction", "mlp").num_layers is None  # the kind's default, 3
+    assert load_config("cee_us", "env=construction", "model=mlp").model.num_layers == 3

@@ -310,3 +310,27 @@ def test_per_member_output_option():
     torch.testing.assert_close(
         per_member.mean(-2), TaskReward("pick_and_place", env="construction")(td)["reward"]
     )
+
+
+@pytest.mark.parametrize("space", ["raw", "normalized"])
+def test_the_disagreement_settings_reach_the_reward_the_recipes_build(space):
+    """intrinsic_reward.space and .disagreement through builders.make_intrinsic_reward:
+    in normalised space the reward divides by the model's delta normalisers' scales."""
+    from ceeus_torchrl import builders
+    from ceeus_torchrl.envs import PlaygroundEnv
+    from ceeus_torchrl.models import GNNEnsemble
+    from ceeus_torchrl.sections import DisagreementSection
+
+    env = PlaygroundEnv(seed=0)
+    model = GNNEnsemble(4, 6, 2, static_dim=5, hidden=8)
+    model.module.agent_delta_norm.scale = torch.full((4,), 3.0)
+    model.module.object_delta_norm.scale = torch.full((6,), 3.0)
+    reward = builders.make_intrinsic_reward(DisagreementSection(disagreement="var", space=space),
+                                            model, env)
+    assert (reward.disagreement, reward.space) == ("var", space)
+    torch.manual_seed(0)
+    agent, objects = torch.randn(5, 7, 4), torch.randn(5, 7, 3, 6)
+    raw = EnsembleDisagreementReward("var").module(agent, objects)
+    # The variance of deltas divided by scale 3 is a ninth of the raw one.
+    expected = raw / 9 if space == "normalized" else raw
+    torch.testing.assert_close(reward.module(agent, objects), expected)

@@ -390,27 +390,11 @@ def _resting_block_successes(env: ConstructionEnv, steps: int) -> list[float]:
     return [float(env.step(_zero())["next", SUCCESS]) for _ in range(steps)]
 
 
-@pytest.mark.parametrize("stable_steps", [0, 2, 5])
-def test_stacking_success_is_sustained_over_stable_steps(stable_steps):
-    """Stacking (sustained_success) reports 1 only after more than stable_steps steps in place."""
-    assert get_task("construction", "stack").sustained_success
-    env = _construction("stack", 1, seed=0, stable_steps=stable_steps)
-    succ = _resting_block_successes(env, stable_steps + 3)
-    assert succ == [0.0] * stable_steps + [1.0] * 3
-
-
-def test_tasks_without_sustained_success_report_at_once(scratch_registry):
-    """sustained_success False: the instantaneous success, whatever stable_steps is."""
-
-    @register_task
-    class Instant(Stack):
-        name = "instant_stack_test"
-        sustained_success = False
-
-    env = _construction("instant_stack_test", 1, seed=0, stable_steps=5)
+def test_stacking_and_pick_and_place_report_each_steps_success_at_once():
+    """The envs report the step's own success; how long it must hold is the scoring's."""
+    env = _construction("stack", 1, seed=0)
     assert _resting_block_successes(env, 3) == [1.0, 1.0, 1.0]
-    assert not get_task("construction", "pick_and_place").sustained_success
-    env = _construction("pick_and_place", 1, seed=0, stable_steps=5)
+    env = _construction("pick_and_place", 1, seed=0)
     for _ in range(30):  # a goal on the table
         env.reset()
         if env.goal[0, 2] < env.height_offset + 1e-6:

@@ -144,3 +144,19 @@ def test_weight_decay_reaches_the_optimiser_and_shrinks_the_weights():
         trainer.fit(_transitions(64))
         norms.append(sum(p.detach().norm() ** 2 for p in model.parameters()).sqrt().item())
     assert norms[1] < 0.99 * norms[0], norms
+
+
+def test_adam_eps_reaches_the_optimiser_and_changes_the_steps():
+    """A large epsilon damps Adam's steps: the same seed and data move the weights less."""
+    moved = []
+    for eps in (1e-4, 1.0):
+        torch.manual_seed(0)
+        model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=8)
+        start = [p.detach().clone() for p in model.parameters()]
+        trainer = EnsembleTrainer(model, epochs=2, batch_size=16, seed=0, lr=1e-2,
+                                  weight_decay=0.0, adam_eps=eps, compile=False)
+        assert trainer.optimizer.param_groups[0]["eps"] == eps
+        trainer.fit(_transitions(64))
+        moved.append(sum((p.detach() - s).norm() ** 2
+                         for p, s in zip(model.parameters(), start, strict=True)).sqrt().item())
+    assert moved[1] < 0.5 * moved[0], moved

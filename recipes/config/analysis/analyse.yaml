@@ -1,5 +1,5 @@
 # Multi-step prediction error of world-model checkpoints (supplementary §D, Fig. S6).
-# The keys are recipes/configs.py's AnalyseConfig; this file holds only the defaults
+# The keys are recipes/schemas/analysis.py's AnalyseConfig; this file holds only the defaults
 # list and Hydra's settings. Give checkpoints=[...] on the command line; budget=smoke
 # shrinks the held-out set and the horizon (a plain key here: this folder has no budget group).
 defaults:

@@ -1,5 +1,5 @@
 # Uncertainty heatmaps of world-model checkpoints (the paper's Figs. 3, S4, S5). The
-# schema is recipes/configs.py's HeatmapConfig; this file holds only the defaults list
+# schema is recipes/schemas/analysis.py's HeatmapConfig; this file holds only the defaults list
 # and Hydra's settings. Give checkpoints=[...] on the command line.
 defaults:
   - heatmaps_schema

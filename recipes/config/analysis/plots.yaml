@@ -1,5 +1,5 @@
 # The free-play figure of finished or stopped runs (interaction metrics, losses, held-out
-# state error, time per part). The schema is recipes/configs.py's PlotsConfig; this file
+# state error, time per part). The schema is recipes/schemas/analysis.py's PlotsConfig; this file
 # holds only the defaults list and Hydra's settings. Give runs=[...] on the command line.
 defaults:
   - plots_schema

@@ -1,7 +1,7 @@
 # Offline RL on free-play data (paper §C.5, Table S8). The schema and its defaults
 # In a folder of its own: config/ holds the free-play recipe's `budget` group, which would
 # turn this recipe's plain `budget=` key into a group override.
-# (CQL's Table S8a settings, HER per env) are in recipes/configs.py (OfflineRLConfig);
+# (CQL's Table S8a settings, HER per env) are in recipes/schemas/offline_rl.py (OfflineRLConfig);
 # `--cfg job` prints the composed config.
 defaults:
   - offline_rl_schema
