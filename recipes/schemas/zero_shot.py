@@ -32,7 +32,9 @@ class TaskSection:
 
     name: str = MISSING
     env: str = MISSING
-    episode_length: int | None = None  # None: the task's own (push: 700 above five objects)
+    # each task option's own where it does not depend on the object count; None: the
+    # task's rule for num_objects (push: 700 steps above five objects)
+    episode_length: int | None = None
     # paper | original; each task option defaults to the form behind the published
     # numbers (Task.published_reward_form: the original code's where the task has one)
     reward_form: str = "paper"
@@ -108,8 +110,13 @@ def register_zero_shot() -> None:
             if name == "free_play":
                 continue
             task = get_task(env, name)
+            # A length that does not depend on the object count is shown (--cfg job);
+            # push's (700 above five objects) is left to the count the run plays.
+            low, high = object_range(env)
+            lengths = {task.episode_length(n) for n in range(low, high + 1)}
             cs.store(group="task", name=name, package="_global_", node={
                 "task": node_of(TaskSection, name=name, env=env,
+                              episode_length=lengths.pop() if len(lengths) == 1 else None,
                               reward_form=task.published_reward_form,
                               success_form=task.published_success_form),
                 "planner": dataclasses.asdict(task.planner_config()),

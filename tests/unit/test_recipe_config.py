@@ -136,7 +136,10 @@ def test_zero_shot_task_options_come_from_the_registry(env, name):
     assert dataclasses.asdict(cfg.planner) == dataclasses.asdict(task.planner_config())
     assert (cfg.env, cfg.task.env, cfg.task.name) == (env, env, name)
     assert (cfg.num_objects, cfg.seed) == (task.num_objects, task.eval_seed)
-    assert cfg.task.episode_length is None  # the task's own rule for the object count
+    # The task's own length where it does not depend on the object count (shown by
+    # --cfg job), else None: the task's rule for the count played (push).
+    fixed = cfg.task.episode_length
+    assert fixed == task.episode_length(cfg.num_objects) if name != "push" else fixed is None
 
 
 def test_zero_shot_table_s4_values():
@@ -446,3 +449,15 @@ def test_a_resumed_logger_continues_where_the_run_directory_is_now(tmp_path):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+@pytest.mark.parametrize("name, steps", [("open_drawer", 250), ("open_slide", 250),
+                                         ("push_green", 150), ("flat_block_off_table", 300)])
+def test_robodesk_zero_shot_options_are_the_originals(name, steps):
+    """The original's controller_tasks.yaml and per-task files: horizon 40, 64 samples,
+    5 elites, its episode lengths and cost functions (reward_form=original)."""
+    cfg = load_config("zero_shot", f"task={name}", "model=ground_truth")
+    p = cfg.planner
+    assert (p.planning_horizon, p.num_samples, p.num_elites) == (40, 64, 5)
+    assert (cfg.task.episode_length, cfg.task.reward_form, cfg.task.counting) == (
+        steps, "original", "total")
