@@ -38,6 +38,26 @@ SMALL = ("env=playground", "budget=smoke", "env.iterations=3", "env.episodes_per
 """The small PLAYGROUND free play the in-process runs use (3 iterations of 3 rounds)."""
 
 
+def run_here(script: str, *overrides: str, check: bool = True,
+             threads: int | None = None) -> subprocess.CompletedProcess:
+    """:func:`run_recipe` in this process (:func:`start_in_process`): the same composition,
+    checks and outputs without a fresh interpreter's imports. Its result has the exit
+    status (1 with a one-line message, which ends ``stderr``) and what the recipe printed."""
+    import io
+
+    overrides = (*overrides, *([f"num_threads={threads}"] if threads else []))
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        result = start_in_process(script, *overrides)
+    message = "" if result is None or isinstance(result, int) else f"{result}\n"
+    code = 0 if result is None else result if isinstance(result, int) else 1
+    proc = subprocess.CompletedProcess([script, *overrides], code, out.getvalue(),
+                                       err.getvalue() + message)
+    if check and code != 0:
+        raise AssertionError(f"{script} {overrides} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
 def run_recipe(script: str, *overrides: str, check: bool = True, timeout: float = 900,
                cwd: Path = ROOT, threads: int | None = None) -> subprocess.CompletedProcess:
     """``python recipes/<script> overrides...`` in a fresh interpreter, as a user runs it

@@ -9,7 +9,7 @@ from pathlib import Path
 import matplotlib
 import pytest
 import torch
-from helpers import run_recipe as recipe
+from helpers import run_here as recipe  # in this process: the recipe, not its launch
 from tensordict import TensorDict
 from torch import nn
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import ENV, run_recipe
+from helpers import ENV, run_here
 
 from ceeus_torchrl.tasks import get_task
 
@@ -23,7 +23,7 @@ TINY = ["planner_options.compile=false", "planner.planning_horizon=4", "planner.
         "planner.num_elites=2", "planner.iterations=1", "episode_length=6", "workers=1"]
 
 
-recipe = run_recipe  # the one subprocess runner (tests/helpers.py)
+recipe = run_here  # in this process; the kill and Ray checks launch it
 
 
 @pytest.fixture(scope="module")
@@ -241,7 +241,8 @@ def test_an_agent_that_does_nothing_scores_the_start_states(tmp_path: Path):
 
 
 def test_an_episode_whose_score_is_settled_stops_early():
-    """Stacking is scored by its maximum: once solved, the rest cannot change the score."""
+    """Once a score is 1.0 (stacking: the tower held on more than 5 steps), the rest cannot
+    change it: the episode stops there."""
     import torch
 
     from ceeus_torchrl.metrics import score_is_final
@@ -250,8 +251,10 @@ def test_an_episode_whose_score_is_settled_stops_early():
     assert not score_is_final(torch.tensor([0.0, 0.5]), "max")
     assert not score_is_final(torch.ones(5), "sustained")  # held 5 steps, needs more than 5
     assert score_is_final(torch.ones(6), "sustained")
+    assert not score_is_final(torch.ones(6), "tower")  # 5 steps complete with the one before
+    assert score_is_final(torch.ones(7), "tower")
     assert not score_is_final(torch.ones(3), "final")
-    # A worker that plays a two-block stack whose blocks already stand stacked stops at once.
+    # A worker that plays a two-block stack stops as soon as the tower counts.
     worker = evaluation.EpisodeWorker({"planning_horizon": 2, "num_samples": 4, "num_elites": 2,
                                        "iterations": 1}, compile=False, matmul_dtype="float32")
     spec = evaluation.parse_task("construction", "stack:2", "published")
@@ -273,4 +276,5 @@ def test_an_episode_whose_score_is_settled_stops_early():
     env.step = step_solved
     row = worker.play(episode)
     worker.close()
-    assert row["score"] == 1.0 and row["steps_played"] == 3
+    # Complete from step 3: steps 4 to 9 are the six complete with the one before.
+    assert row["score"] == 1.0 and row["steps_played"] == 9

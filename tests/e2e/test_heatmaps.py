@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import run_here
 from tensordict import TensorDict
 
 from ceeus_torchrl.analysis.heatmap_figures import (
@@ -32,9 +30,6 @@ from ceeus_torchrl.models import (
     save_world_model,
 )
 from ceeus_torchrl.rewards import EnsembleDisagreementReward
-
-ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
 
 
 @pytest.fixture(scope="module")
@@ -183,8 +178,7 @@ def test_free_play_hook_writes_png_and_summary(tmp_path):
 
 
 def _recipe(*overrides: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / "heatmaps.py"), *overrides],
-                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=600)
+    return run_here("heatmaps.py", *overrides, check=False)
 
 
 def test_recipe_smoke_writes_pngs_and_json(tmp_path):

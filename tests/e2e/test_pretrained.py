@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import run_here
 
 from ceeus_torchrl.models import (
     GNNEnsemble,
@@ -16,8 +14,6 @@ from ceeus_torchrl.models import (
     load_world_model,
     pretrained_names,
 )
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_pretrained_playground_loads_by_name():
@@ -54,14 +50,10 @@ def test_unknown_pretrained_name_lists_the_shipped_ones():
 @pytest.mark.slow
 def test_zero_shot_runs_the_pretrained_model(tmp_path: Path):
     # The README's command, shortened (a tiny planner, two short episodes).
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / "zero_shot.py"), "env=playground", "task=push",
-         "checkpoint=pretrained:playground", "episodes=2", "task.episode_length=8",
-         "planner_options.compile=false", "planner.num_samples=8", "planner.num_elites=2",
-         "planner.iterations=1", f"output_dir={tmp_path}"],
-        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
-        timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    run_here("zero_shot.py", "env=playground", "task=push", "checkpoint=pretrained:playground",
+             "episodes=2", "task.episode_length=8", "planner_options.compile=false",
+             "planner.num_samples=8", "planner.num_elites=2", "planner.iterations=1",
+             f"output_dir={tmp_path}", threads=1)
     result = json.loads((tmp_path / "results.json").read_text())
     assert result["model"] == "GNNEnsemble" and result["episodes"] == 2
     assert result["checkpoint"].endswith("pretrained/playground.pt")

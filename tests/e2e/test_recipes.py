@@ -15,7 +15,7 @@ import helpers
 import pytest
 import torch
 from helpers import (
-    run_recipe as evaluate,  # no num_threads: evaluate.py has worker_threads
+    run_here as evaluate,  # no num_threads: evaluate.py has worker_threads
 )
 from tensordict import TensorDict
 
@@ -24,7 +24,10 @@ HAS_GL = os.environ.get("MUJOCO_GL") not in (None, "disable")  # set by conftest
 ENV = helpers.ENV
 
 
-run_recipe = functools.partial(helpers.run_recipe, threads=1)
+# The recipes run in this process (helpers.run_here) but where the command line itself is
+# what a test checks: Hydra's --multirun, exit codes and one-line errors, kills.
+run_recipe = functools.partial(helpers.run_here, threads=1)
+launch = functools.partial(helpers.run_recipe, threads=1)
 
 
 def free_play(run_dir: Path, env: str, *extra: str) -> subprocess.CompletedProcess:
@@ -69,7 +72,7 @@ def test_free_play_playground_writes_run_directory(playground_run: Path):
 def test_tensorboard_logger_and_multirun(tmp_path: Path):
     pytest.importorskip("tensorboard")
     sweep = tmp_path / "sweep"
-    run_recipe("cee_us.py", "--multirun", "env=playground", "budget=smoke", "env.iterations=1",
+    launch("cee_us.py", "--multirun", "env=playground", "budget=smoke", "env.iterations=1",
                "heldout_episodes=0", "logger=tensorboard", "seed=0,1", f"output_dir={sweep}")
     for job in ("0", "1"):
         assert (sweep / job / "config.yaml").is_file()
@@ -258,18 +261,14 @@ def test_multisync_run_plans_with_current_weights_and_resumes_without_losing_dat
 
 
 def test_command_line_errors_are_one_line(tmp_path: Path):
-    """What Hydra cannot compose and what the recipe refuses both exit 1 with one line
-    (the in-process checks of every such error are in tests/integration/test_recipe_errors.py)."""
-    proc = run_recipe("cee_us.py", "env=playgrond", f"output_dir={tmp_path / 'a'}", check=False)
+    """What Hydra cannot compose exits 1 with one line and leaves nothing behind (the
+    recipes' own refusals, the same one line, are checked in process by
+    tests/integration/test_recipe_errors.py)."""
+    proc = launch("cee_us.py", "env=playgrond", f"output_dir={tmp_path / 'a'}", check=False)
     assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
         "config error: env=playgrond: no such option (options: construction, playground, "
         "robodesk)"], proc.stderr
-    bad = tmp_path / "model.pt"
-    bad.write_bytes(b"not a checkpoint")
-    proc = run_recipe("zero_shot.py", "env=playground", "task=push", f"checkpoint={bad}",
-                      f"output_dir={tmp_path / 'zs'}", check=False)
-    assert proc.returncode == 1 and "is truncated or corrupt" in proc.stderr
-    assert "Traceback" not in proc.stderr and not (tmp_path / "zs").exists()
+    assert not (tmp_path / "a").exists()
 
 
 @pytest.mark.slow
