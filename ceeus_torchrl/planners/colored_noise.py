@@ -175,4 +175,18 @@ def colored_noise_actions(
     return noise.transpose(-1, -2)
 
 
-__all__ = ["NoiseNormalization", "colored_noise", "colored_noise_actions"]
+def noise_sampler(config, plan_state, batch: int, action_dim: int, device: torch.device,
+                  dtype: torch.dtype):
+    """iCEM's sampler: ``rows -> [batch, rows, H, A]`` colored noise (``config.noise_beta``),
+    env ``b`` of the batch drawing from its own generator of ``plan_state``."""
+
+    def sample(rows: int) -> torch.Tensor:
+        return torch.stack([colored_noise_actions(
+            config.noise_beta, rows, config.planning_horizon, action_dim,
+            generator=plan_state.generator(b, device), device=device, dtype=dtype,
+            normalization=config.noise_normalization) for b in range(batch)], 0)
+
+    return sample
+
+
+__all__ = ["NoiseNormalization", "colored_noise", "colored_noise_actions", "noise_sampler"]

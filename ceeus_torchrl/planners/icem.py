@@ -14,18 +14,16 @@ rewards after the first ``done`` ignored.
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torchrl.data import Bounded, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from ceeus_torchrl.planners.colored_noise import colored_noise_actions
+from ceeus_torchrl.planners.colored_noise import noise_sampler
 from ceeus_torchrl.planners.config import ICEMConfig
 from ceeus_torchrl.planners.icem_loop import icem_optimize
 from ceeus_torchrl.planners.imagination import (
@@ -34,26 +32,13 @@ from ceeus_torchrl.planners.imagination import (
     imagined_step,
     implements_imagination,
     rollout_rewards,
+    trajectory_costs,
 )
-from ceeus_torchrl.planners.plan_state import PlanState
+from ceeus_torchrl.planners.plan_state import PlanState, action_bounds
 
 __all__ = ["MATMUL_DTYPES", "ICEMPlanner"]
 
 logger = logging.getLogger(__name__)
-
-
-def action_bounds(spec: TensorSpec) -> dict[str, torch.Tensor]:
-    """``low``, ``high``, their midpoint ``mid`` and half range ``half``, flat ``[A]``
-    (an unbounded spec: infinite bounds, mid 0, half range 1)."""
-    device = spec.device if spec.device is not None else torch.device("cpu")
-    dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
-    numel = int(math.prod(spec.shape)) if tuple(spec.shape) else 1
-    if isinstance(spec, Bounded):
-        low = spec.space.low.to(device, dtype).reshape(-1)
-        high = spec.space.high.to(device, dtype).reshape(-1)
-        return {"low": low, "high": high, "mid": (low + high) / 2, "half": (high - low) / 2}
-    low = torch.full((numel,), -math.inf, device=device, dtype=dtype)
-    return {"low": low, "high": -low, "mid": torch.zeros_like(low), "half": torch.ones_like(low)}
 
 
 class ICEMPlanner(MPCPlannerBase):
@@ -170,13 +155,8 @@ class ICEMPlanner(MPCPlannerBase):
         return self.plan_state.seed
 
     def reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        """Reset the env, as ``reset`` of TorchRL's planners does: ``self.env.reset(...)``.
-
-        TorchRL's ``CEMPlanner(env).reset`` resolves, through
-        ``TensorDictModule``'s attribute fallback, to the wrapped env's
-        ``reset``; this is the same, spelled out. It leaves the planning
-        state alone: see :meth:`reset_plan`.
-        """
+        """``self.env.reset(...)``, as TorchRL's ``CEMPlanner(env).reset`` (through
+        ``TensorDictModule``'s attribute fallback); the plan stays: see :meth:`reset_plan`."""
         return self.env.reset(tensordict, **kwargs)
 
     def reset_plan(self, mask: torch.Tensor | None = None) -> None:
@@ -202,41 +182,20 @@ class ICEMPlanner(MPCPlannerBase):
         return self._mid.expand(batch, self._cfg.planning_horizon, self._action_numel).clone()
 
     # ------------------------------------------------------------- evaluation
-    def _reduce(self, rewards: torch.Tensor) -> torch.Tensor:
-        """Per-step rewards ``[Bf, n, H]`` or per member ``[Bf, n, H, E]`` -> costs ``[Bf, n]``."""
-        per_member = rewards if rewards.dim() == 4 else rewards.unsqueeze(-1)
-        if self._cfg.cost_along_trajectory == "sum":
-            trajectory = per_member.sum(2)
-        else:
-            start = 1 if self._cfg.best_skip_first else 0
-            trajectory = per_member[:, :, start:].amax(2)
-        return -trajectory.mean(-1)
-
     def _evaluator(self, tensordict: TensorDictBase, batch: int) -> Callable[[torch.Tensor], torch.Tensor]:
         if not self.fast_path:
             rewards = rollout_rewards(self.env, tensordict, batch, action_key=self.action_key,
                                       action_shape=self._action_shape, reward_key=self.reward_key)
-            return lambda actions: self._reduce(rewards(actions))
+            return lambda actions: trajectory_costs(rewards(actions), self._cfg)
         state = self.env.expand_state(tensordict)
 
         def imagined(actions: torch.Tensor) -> torch.Tensor:
             num = actions.shape[1]
             start = {key: value.unsqueeze(1).expand(batch, num, *value.shape[1:])
                      for key, value in state.items()}
-            return self._reduce(self.env.imagine(start, actions, step=self._step))
+            return trajectory_costs(self.env.imagine(start, actions, step=self._step), self._cfg)
 
         return imagined
-
-    def _noise_sampler(self, batch: int) -> Callable[[int], torch.Tensor]:
-        cfg = self._cfg
-
-        def sample(rows: int) -> torch.Tensor:
-            return torch.stack([colored_noise_actions(
-                cfg.noise_beta, rows, cfg.planning_horizon, self._action_numel,
-                generator=self.plan_state.generator(b, self._device), device=self._device,
-                dtype=self._dtype, normalization=cfg.noise_normalization) for b in range(batch)], 0)
-
-        return sample
 
     # --------------------------------------------------------------- planning
     @torch.no_grad()
@@ -258,7 +217,9 @@ class ICEMPlanner(MPCPlannerBase):
         if began is not None:
             self.reset_plan(began)
         result = icem_optimize(
-            self._cfg, self._evaluator(flat, batch), self._noise_sampler(batch),
+            self._cfg, self._evaluator(flat, batch),
+            noise_sampler(self._cfg, self.plan_state, batch, self._action_numel, self._device,
+                          self._dtype),
             mean=plan.mean, elites=plan.elites, has_elites=plan.has_elites,
             low=self._low, high=self._high, half_range=self._half,
             ensemble_copies=self.ensemble_size,
@@ -267,12 +228,8 @@ class ICEMPlanner(MPCPlannerBase):
             plan.elites = result.elites.clone()
             plan.has_elites = torch.ones_like(plan.has_elites)
         plan.mean = result.mean.clone()
-        self.last_plan = {
-            "actions": result.pool,
-            "costs": result.pool_costs,
-            "elite_mean": result.elite_mean,
-            "best_costs": result.best_costs,
-        }
+        self.last_plan = {"actions": result.pool, "costs": result.pool_costs,
+                          "elite_mean": result.elite_mean, "best_costs": result.best_costs}
         self._record_nans(int(result.nan_count))
         return result.action.reshape(*batch_shape, *self._action_shape)
 
@@ -281,10 +238,8 @@ class ICEMPlanner(MPCPlannerBase):
         if count == 0:
             return
         self.nan_cost_count += count
-        msg = (
-            f"ICEMPlanner: {count} candidate cost(s) were NaN in this call and were "
-            f"excluded from the elites ({self.nan_cost_count} so far)"
-        )
+        msg = (f"ICEMPlanner: {count} candidate cost(s) were NaN in this call and were "
+               f"excluded from the elites ({self.nan_cost_count} so far)")
         logger.warning(msg)
         if not self._warned_nan:
             warnings.warn(msg, RuntimeWarning, stacklevel=3)

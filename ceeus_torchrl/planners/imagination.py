@@ -23,7 +23,7 @@ from ceeus_torchrl.compile import compile_or_none, warn_compile_fallback
 from ceeus_torchrl.keys import REWARD_PER_MEMBER
 
 __all__ = ["MATMUL_DTYPES", "ImaginationEnv", "State", "StepFn", "checked_matmul_dtype",
-           "imagined_step", "implements_imagination", "rollout_rewards"]
+           "imagined_step", "implements_imagination", "rollout_rewards", "trajectory_costs"]
 
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 """``matmul_dtype`` names and the GEMM dtype each selects (``None``: the model's own)."""
@@ -165,3 +165,16 @@ def rollout_rewards(env: EnvBase, tensordict: TensorDictBase, batch: int, *,
         return reward if per_member else reward.sum(-1, keepdim=True)
 
     return rewards
+
+
+def trajectory_costs(rewards: torch.Tensor, config) -> torch.Tensor:
+    """Candidates' costs ``[Bf, n]`` from per-step rewards ``[Bf, n, H]`` or per member
+    ``[Bf, n, H, E]``: each member's rewards reduced over the horizon (``sum``, or the best
+    step, ``config.cost_along_trajectory``), then negated and averaged (paper §B)."""
+    per_member = rewards if rewards.dim() == 4 else rewards.unsqueeze(-1)
+    if config.cost_along_trajectory == "sum":
+        trajectory = per_member.sum(2)
+    else:
+        start = 1 if config.best_skip_first else 0
+        trajectory = per_member[:, :, start:].amax(2)
+    return -trajectory.mean(-1)

@@ -3,14 +3,30 @@ kept elites, and one seeded generator per env."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
+from torchrl.data import Bounded, TensorSpec
 
 RESET_KEYS: tuple[NestedKey, ...] = ("is_init", "_reset", "reset", "done")
 """Input entries whose True value starts an env's plan afresh (TorchRL's ``InitTracker`` writes ``is_init``)."""
+
+
+def action_bounds(spec: TensorSpec) -> dict[str, torch.Tensor]:
+    """``low``, ``high``, their midpoint ``mid`` and half range ``half``, flat ``[A]``
+    (an unbounded spec: infinite bounds, mid 0, half range 1)."""
+    device = spec.device if spec.device is not None else torch.device("cpu")
+    dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
+    numel = int(math.prod(spec.shape)) if tuple(spec.shape) else 1
+    if isinstance(spec, Bounded):
+        low = spec.space.low.to(device, dtype).reshape(-1)
+        high = spec.space.high.to(device, dtype).reshape(-1)
+        return {"low": low, "high": high, "mid": (low + high) / 2, "half": (high - low) / 2}
+    low = torch.full((numel,), -math.inf, device=device, dtype=dtype)
+    return {"low": low, "high": -low, "mid": torch.zeros_like(low), "half": torch.ones_like(low)}
 
 
 class PlanState:
