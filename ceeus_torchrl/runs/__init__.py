@@ -10,6 +10,7 @@ run as one object (collect a round, train, log, checkpoint, resume).
 from __future__ import annotations
 
 from ceeus_torchrl.runs.cli import (
+    did_you_mean,
     latest_run,
     launch,
     log_file,
@@ -59,6 +60,7 @@ __all__ = [
     "StopRequested",
     "StopSignals",
     "Training",
+    "did_you_mean",
     "find_resume_state",
     "flat_config",
     "format_seconds",

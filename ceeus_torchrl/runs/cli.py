@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -60,16 +60,36 @@ def one_line_config_errors() -> Iterator[None]:
         raise SystemExit(f"config error: {_composition_message(err)}") from None
 
 
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """`` (did you mean X?)`` for the known name closest to ``name``, else ``""``."""
+    import difflib
+
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
 def _composition_message(err: BaseException) -> str:
+    import dataclasses
+
     from hydra.errors import MissingConfigException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
 
     if isinstance(err, MissingConfigException) and err.missing_cfg_file:
         group, _, option = err.missing_cfg_file.rpartition("/")
         known = f" (options: {', '.join(err.options)})" if err.options else ""
-        return f"{group + '=' if group else ''}{option}: no such option{known}"
+        hint = did_you_mean(option, err.options or ())
+        return f"{group + '=' if group else ''}{option}: no such option{hint or known}"
     cause = err.__cause__ if err.__cause__ is not None else err
     key = getattr(cause, "full_key", None)
     first = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+    if key and isinstance(cause, (ConfigAttributeError, ConfigKeyError)):
+        section = getattr(cause, "object_type", None)
+        if dataclasses.is_dataclass(section):  # an unknown key: the section's closest one
+            parent, _, name = key.rpartition(".")
+            names = [f.name for f in dataclasses.fields(section)]
+            hint = did_you_mean(name, names)
+            if hint:
+                first += hint.replace("mean ", f"mean {parent + '.' if parent else ''}")
     return f"{key}: {first}" if key else first
 
 

@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
+from ceeus_torchrl import runs
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.sections import (
     PlannerOptions,
@@ -158,8 +159,9 @@ def load(cfg: DictConfig) -> Any:
         known = {f.name for f in dataclasses.fields(OmegaConf.get_type(node))}
         for key in node:
             if key not in known:
-                raise SystemExit(f"config error: {path}{key} is not a key of the config "
-                                 "(--cfg job lists them)")
+                hint = runs.did_you_mean(key, known).replace("mean ", f"mean {path}")
+                raise SystemExit(f"config error: {path}{key} is not a key of the config"
+                                 f"{hint or ' (--cfg job lists them)'}")
     try:
         return OmegaConf.to_object(cfg)
     except (ValueError, OmegaConfBaseException) as err:

@@ -266,8 +266,7 @@ def test_command_line_errors_are_one_line(tmp_path: Path):
     tests/integration/test_recipe_errors.py)."""
     proc = launch("cee_us.py", "env=playgrond", f"output_dir={tmp_path / 'a'}", check=False)
     assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
-        "config error: env=playgrond: no such option (options: construction, playground, "
-        "robodesk)"], proc.stderr
+        "config error: env=playgrond: no such option (did you mean playground?)"], proc.stderr
     assert not (tmp_path / "a").exists()
 
 

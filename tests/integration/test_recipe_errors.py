@@ -60,8 +60,8 @@ def test_bad_simulator_settings_fail_in_one_line(tmp_path: Path, script: str,
     (["model.ensemble_size=1"], "model.ensemble_size"),
     (["env.num_envs=3"], "env.num_envs"),  # smoke: 2 episodes per iteration
     (["collector=multisync", "collector.workers=4"], "collector.workers"),
-    (["env=playgrond"], "env=playgrond: no such option (options: construction, playground, "
-                        "robodesk)"),
+    (["env=playgrond"], "env=playgrond: no such option (did you mean playground?)"),
+    (["env=moon"], "env=moon: no such option (options: construction, playground, robodesk)"),
 ])
 def test_bad_free_play_values_fail_in_one_line_before_anything_is_written(
         tmp_path: Path, overrides: list[str], named: str):
@@ -111,3 +111,26 @@ def test_a_run_saved_with_the_planner_options_in_planner_resumes():
     assert new["planner"] == {"num_samples": 8}
     assert new["planner_options"] == {"compile": False, "matmul_dtype": "bfloat16"}
     assert new["intrinsic_reward"] == {"name": "disagreement"}
+
+
+@pytest.mark.parametrize("script, overrides, message", [
+    ("cee_us.py", ["planner.horizn=5"], "(did you mean planner.planning_horizon?)"),
+    ("cee_us.py", ["+planner.horizn=5"], "(did you mean planner.planning_horizon?)"),
+    ("cee_us.py", ["planner.init_std=abc"],
+     "planner.init_std: Value 'abc' of type 'str' could not be converted to Float"),
+    ("zero_shot.py", ["task=pushh"], "task=pushh: no such option (did you mean push?)"),
+    ("evaluate.py", ["runs=[x]", "tasks=[push]", "episodes=abc"],
+     "episodes: Value 'abc' of type 'str' could not be converted to Integer"),
+    ("evaluate.py", ["runs=[x]", "tasks=[push]", "episode=3"], "(did you mean episodes?)"),
+    ("offline_rl.py", ["env=playground", "tasks=[reach_agent]", "dataset=[x]"],
+     "(did you mean datasets?)"),
+    ("heatmaps.py", ["checkpoints=[x]", "+bins=3"], "bins is not a key of the config"),
+])
+def test_a_mistyped_command_line_fails_in_one_line_with_a_suggestion(tmp_path: Path, script: str,
+                                                                     overrides: list[str],
+                                                                     message: str):
+    """Hydra's own errors (unknown keys and options, wrong types), in one line naming the key."""
+    out = start_in_process(script, f"output_dir={tmp_path / 'out'}", *overrides)
+    assert isinstance(out, str) and out.startswith("config error: ") and "\n" not in out, out
+    assert message in out, out
+    assert not (tmp_path / "out").exists()
