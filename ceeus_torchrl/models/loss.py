@@ -283,7 +283,8 @@ class EnsembleDeltaLoss(LossModule):
     and real normalised deltas (next state minus state), averaged over its
     batch rows and all output dims (agent dims and every object's dynamic
     dims, equally weighted), summed over members. The normalisers are part
-    of the model and are not updated here: call
+    of the model and are not updated here (a model whose normalisers were
+    never fitted is refused with a ``ValueError``): call
     :meth:`model.update_normalizers(transitions)
     <ceeus_torchrl.models.EnsembleWorldModel.update_normalizers>` on the
     data first (again whenever it grows, as the trainer does).
@@ -324,6 +325,7 @@ class EnsembleDeltaLoss(LossModule):
         ...     ("next", "agent", "observation"): torch.randn(5, 16, 2),
         ...     ("next", "objects", "observation"): torch.randn(5, 16, 4, 3),
         ... }, [5, 16])
+        >>> model.update_normalizers(batch.reshape(-1))  # the statistics the loss compares in
         >>> out = loss(batch)
         >>> sorted(out.keys()), out["loss_world_model"].shape
         (['loss_world_model', 'member_loss'], torch.Size([]))
@@ -362,6 +364,17 @@ class EnsembleDeltaLoss(LossModule):
         self.world_model = world_model
         self._in_keys: list[NestedKey] | None = None
         self._out_keys: list[NestedKey] | None = None
+        self._normalizers_checked = False  # once: the check reads the counts (a host sync)
+
+    def _require_fitted_normalizers(self) -> None:
+        unfitted = [name for name, norm in self.net.normalizers().items()
+                    if float(norm.count) <= norm.count_init]
+        if unfitted:
+            raise ValueError(
+                f"EnsembleDeltaLoss: the model's normalisers were never fitted "
+                f"({', '.join(unfitted)}): call model.update_normalizers(transitions) on the "
+                "training data first (the loss compares normalised deltas)")
+        self._normalizers_checked = True
 
     @property
     def net(self) -> EnsembleDynamicsNet:
@@ -441,6 +454,8 @@ class EnsembleDeltaLoss(LossModule):
                 )
             return value.reshape(e, -1, *value.shape[len(lead) :])
 
+        if not self._normalizers_checked:
+            self._require_fitted_normalizers()
         state = (keys.agent_observation, keys.objects_observation)
         losses = member_losses(
             net,

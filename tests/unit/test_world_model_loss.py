@@ -121,6 +121,7 @@ def test_flat_or_member_last_batches_are_refused_with_the_fix():
     model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=8)
     loss = EnsembleDeltaLoss(model)
     data = _transitions(64)
+    model.update_normalizers(data)
     with pytest.raises(ValueError, match="member-first.*EnsembleBatchTransform"):
         loss(data)
     with pytest.raises(ValueError, match="member-first"):
@@ -261,3 +262,20 @@ def test_steps_per_fit_matches_fit(n):
     assert trainer.steps_per_fit(0) == 0
     with pytest.raises(ValueError):
         trainer.steps_per_fit(-1)
+
+
+def test_a_model_whose_normalisers_were_never_fitted_is_refused():
+    """The loss compares normalised deltas: unfitted normalisers give a clear error, once."""
+    model = GNNEnsemble(agent_dim=2, object_dim=3, action_dim=2, hidden=8, ensemble_size=2)
+    batch = TensorDict({
+        ("agent", "observation"): torch.randn(2, 8, 2),
+        ("objects", "observation"): torch.randn(2, 8, 4, 3),
+        "action": torch.rand(2, 8, 2),
+        ("next", "agent", "observation"): torch.randn(2, 8, 2),
+        ("next", "objects", "observation"): torch.randn(2, 8, 4, 3),
+    }, [2, 8])
+    loss = EnsembleDeltaLoss(model)
+    with pytest.raises(ValueError, match=r"never fitted \(agent, objects, action.*update_normalizers"):
+        loss(batch)
+    model.update_normalizers(batch.reshape(-1))
+    assert loss(batch)["loss_world_model"].isfinite()
