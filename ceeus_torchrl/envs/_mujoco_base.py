@@ -203,8 +203,11 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
             set; ``None`` takes the task's length for ``num_objects``.
         seed: seed of the env's own generator; ``None`` draws a random one.
         device: device of the returned tensors.
-        reward_form: one of ``task.reward_forms``.
-        success_form: one of ``task.success_forms``.
+        reward_form: one of ``task.reward_forms``; ``None``: the task's
+            ``published_reward_form`` (the original code's where the task has one),
+            as the recipes use.
+        success_form: one of ``task.success_forms``; ``None``: the task's
+            ``published_success_form``.
         observe_sim_state: add the simulator's full state (``"sim_state"``,
             :data:`~ceeus_torchrl.keys.SIM_STATE`) to every observation, for
             planning with the simulator itself as the world model
@@ -230,11 +233,14 @@ class ObjectCentricMujocoEnv(EnvBase, abc.ABC):
         max_episode_steps: int | None = None,
         seed: int | None = None,
         device: torch.device | str | None = None,
-        reward_form: str = "paper",
-        success_form: str = "paper",
+        reward_form: str | None = None,
+        success_form: str | None = None,
         observe_sim_state: bool = False,
     ) -> None:
         name = type(self).__name__
+        # The forms behind the published numbers, as the recipes play them, unless given.
+        reward_form = task.published_reward_form if reward_form is None else reward_form
+        success_form = task.published_success_form if success_form is None else success_form
         if reward_form not in task.reward_forms:
             raise ValueError(
                 f"{name}: unknown reward_form {reward_form!r} for {task.name}; "

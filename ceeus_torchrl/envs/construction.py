@@ -130,9 +130,10 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         seed: seed of the env's own generator (``None``: random).
         max_episode_steps: episode length; ``None`` takes the task's default.
         reward_form: ``"paper"`` (Eqs. S3-S8) or ``"original"`` (the original
-            planning costs, negated; only Throwing differs, docs/deviations.md D16).
+            planning costs, negated; only Throwing differs, docs/deviations.md D16);
+            ``None``: the task's published form (``"original"``), as the recipes use.
         success_form: one of the task's ``success_forms`` (the built-in
-            CONSTRUCTION tasks have only ``"paper"``).
+            CONSTRUCTION tasks have only ``"paper"``; ``None``: the published one).
         disable_base_contacts: remove the meaningless robot-base/table contacts
             (default: kept, as in the original, docs/deviations.md D28).
         backend: ``"fetch"`` (the gymnasium-robotics Fetch robot) or
@@ -181,8 +182,8 @@ class ConstructionEnv(ObjectCentricMujocoEnv):
         *,
         seed: int | None = None,
         max_episode_steps: int | None = None,
-        reward_form: str = "paper",
-        success_form: str = "paper",
+        reward_form: str | None = None,
+        success_form: str | None = None,
         disable_base_contacts: bool = False,
         backend: str = "fetch",
         device: torch.device | str | None = None,

@@ -257,8 +257,10 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         max_episode_steps: episode length; ``None`` takes the task's (free
             play 200; push 500, 700 with more than five objects).
         reward_form: ``"paper"`` or ``"original"``; see the task
-            (:mod:`ceeus_torchrl.tasks.push`).
-        success_form: ``"paper"`` or ``"original"``; see the task.
+            (:mod:`ceeus_torchrl.tasks.push`). ``None``: the form behind the
+            published numbers (push: ``"original"``), as the recipes use.
+        success_form: ``"paper"`` or ``"original"``; see the task (``None``: as
+            ``reward_form``).
         sort_objects: sort ``objects`` into the canonical type order.
         device: device of the returned tensors.
         observe_sim_state: add the simulator's full state (``"sim_state"``) to
@@ -292,8 +294,8 @@ class PlaygroundEnv(ObjectCentricMujocoEnv):
         *,
         seed: int | None = None,
         max_episode_steps: int | None = None,
-        reward_form: str = "paper",
-        success_form: str = "paper",
+        reward_form: str | None = None,
+        success_form: str | None = None,
         sort_objects: bool = True,
         device: torch.device | str | None = None,
         observe_sim_state: bool = False,

@@ -153,8 +153,9 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         task: a ROBODESK task of :mod:`ceeus_torchrl.tasks` by name, or a :class:`Task`.
         seed: seed of the env's own generator (``None``: random).
         max_episode_steps: episode length; ``None`` takes the task's default.
-        reward_form: one of the task's ``reward_forms``.
-        success_form: one of the task's ``success_forms``.
+        reward_form: one of the task's ``reward_forms`` (``None``: the published
+            one, the original's cost functions).
+        success_form: one of the task's ``success_forms`` (``None``: the published one).
         device: device of the returned tensors.
         observe_sim_state: add the simulator's full state (``"sim_state"``) to
             the observation, for :class:`~ceeus_torchrl.envs.GroundTruthModelEnv`.
@@ -187,8 +188,8 @@ class RoboDeskEnv(ObjectCentricMujocoEnv):
         *,
         seed: int | None = None,
         max_episode_steps: int | None = None,
-        reward_form: str = "paper",
-        success_form: str = "paper",
+        reward_form: str | None = None,
+        success_form: str | None = None,
         device: torch.device | str | None = None,
         observe_sim_state: bool = False,
     ) -> None:

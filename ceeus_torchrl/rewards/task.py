@@ -77,7 +77,8 @@ class TaskReward(TensorDictModule):
         task: a :class:`~ceeus_torchrl.tasks.Task`, or its name together with ``env``.
         env: ``"playground"``, ``"construction"`` or ``"robodesk"`` when ``task`` is a name.
         form: one of ``task.reward_forms`` (``"original"``: the original code's
-            cost, where it differs; docs/deviations.md D12 and D16).
+            cost, where it differs; docs/deviations.md D12 and D16); ``None``: the
+            task's ``published_reward_form``, as the recipes plan.
         constants: the task's set-up constants (``task.constants(real_env)``);
             :meth:`from_env` fills them in.
         members: the inputs carry the ensemble dim E (imagination, default);
@@ -107,7 +108,7 @@ class TaskReward(TensorDictModule):
         task: Task | str,
         *,
         env: str | None = None,
-        form: str = "paper",
+        form: str | None = None,
         constants: Mapping[str, Any] | None = None,
         members: bool = True,
         member_mean: bool = True,
@@ -122,6 +123,7 @@ class TaskReward(TensorDictModule):
             task = get_task(env, task)
         if not task.goal_dim:
             raise ValueError(f"TaskReward: {task!r} has no goal, hence no task reward")
+        form = task.published_reward_form if form is None else form
         if form not in task.reward_forms:
             raise ValueError(
                 f"TaskReward: unknown form {form!r} for {task.name}; "

@@ -162,7 +162,7 @@ def test_reset_distribution():
 
 def test_reset_success_reflects_the_initial_state():
     """The reset success is the push success of the initial state."""
-    env = PlaygroundEnv(task="push", seed=0)
+    env = PlaygroundEnv(task="push", seed=0, success_form="paper")
     seen = []
     for _ in range(40):
         td = env.reset()

@@ -125,7 +125,7 @@ def test_push_reward_member_mean():
     objects[:, 1, :, 0] = 1.0  # member 1 predicts every object 1 m away in x
     goal = torch.zeros(3, 2, 4, 2)
     td = state_td(torch.zeros(3, 2, 4), objects, goal)
-    out = TaskReward("push", env="playground")(td)["reward"]
+    out = TaskReward("push", env="playground", form="paper")(td)["reward"]
     # member 0: 4 * -0.23; member 1: 4 * -1.
     torch.testing.assert_close(out, torch.full((3, 1), (-0.92 - 4.0) / 2))
     torch.testing.assert_close(
@@ -166,7 +166,7 @@ def test_throw_reward():
         {AGENT_OBS: torch.zeros(1, 10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal},
         batch_size=[],
     )
-    out = TaskReward("throw", env="construction")(td)["reward"]
+    out = TaskReward("throw", env="construction", form="paper")(td)["reward"]
     expected = -1.0 + 1e-3 * (math.exp(-0.5) - 1.0)
     torch.testing.assert_close(out, torch.tensor([expected]))
     orig = TaskReward(

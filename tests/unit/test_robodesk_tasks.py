@@ -48,7 +48,10 @@ from ceeus_torchrl.tasks import desk, get_task
 from ceeus_torchrl.tasks.robodesk_flat_block_off_table import (
     flat_block_off_table_reward,
 )
-from ceeus_torchrl.tasks.robodesk_open_drawer import open_drawer_reward
+from ceeus_torchrl.tasks.robodesk_open_drawer import (
+    open_drawer_original_reward,
+    open_drawer_reward,
+)
 from ceeus_torchrl.tasks.robodesk_open_slide import open_slide_reward
 from ceeus_torchrl.tasks.robodesk_push_green import push_button_reward
 
@@ -330,12 +333,14 @@ def test_flat_block_off_table_reward() -> None:
 
 
 def test_reward_in_the_env_is_the_task_reward() -> None:
-    env = RoboDeskEnv(task="open_drawer", seed=1)
-    td = env.reset()
-    td[ACTION] = torch.zeros(8)
-    out = env.step(td)["next"]
-    expected = open_drawer_reward(out[AGENT_OBS], out[OBJECTS_OBS])
-    torch.testing.assert_close(out["reward"], expected.reshape(1))
+    """By default the published form (the original's cost), ``reward_form="paper"`` the dense one."""
+    for form, reward in ((None, open_drawer_original_reward), ("paper", open_drawer_reward)):
+        env = RoboDeskEnv(task="open_drawer", seed=1, reward_form=form)
+        td = env.reset()
+        td[ACTION] = torch.zeros(8)
+        out = env.step(td)["next"]
+        expected = reward(out[AGENT_OBS], out[OBJECTS_OBS])
+        torch.testing.assert_close(out["reward"], expected.reshape(1))
 
 
 # ------------------------------------------------ scripted controllers

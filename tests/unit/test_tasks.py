@@ -460,7 +460,7 @@ def test_throw_reward_forms_switch_the_env_and_task_reward():
     td = TensorDict(
         {AGENT_OBS: torch.zeros(10), OBJECTS_OBS: objects, OBJECTS_GOAL: goal}, []
     )
-    paper = TaskReward("throw", env="construction", members=False)(td.clone())["reward"]
+    paper = TaskReward("throw", env="construction", form="paper", members=False)(td.clone())["reward"]
     orig = TaskReward("throw", env="construction", form="original", members=False)(td)
     assert float(paper) == pytest.approx(-1.0, abs=1e-3)  # x-y only: block 0 is in
     assert float(orig["reward"]) == pytest.approx(-2.0, abs=1e-3)  # z beyond the tolerance
@@ -936,3 +936,17 @@ def test_stacking_success_through_the_registry_is_the_papers_2_cm():
         objects[:, :3] = goal
         objects[1, 0] += offset  # the top block off its goal
         assert task.success(torch.zeros(10), objects, goal).item() == solved, offset
+
+
+@pytest.mark.parametrize("env_name, task", [("playground", "push"), ("construction", "throw"),
+                                            ("construction", "stack"), ("robodesk", "open_slide")])
+def test_envs_and_task_rewards_default_to_the_published_forms_as_the_recipes(env_name, task):
+    """A library user's env and planning reward score a model as zero_shot.py does."""
+    from ceeus_torchrl.envs import ENV_CLASSES
+
+    definition = get_task(env_name, task)
+    env = ENV_CLASSES[env_name](task=task, seed=0)
+    assert (env.reward_form, env.success_form) == (definition.published_reward_form,
+                                                   definition.published_success_form)
+    assert TaskReward(task, env=env_name).module.form == definition.published_reward_form
+    env.close()
