@@ -155,15 +155,13 @@ def test_free_play_writes_heatmaps_at_its_interval_and_plays_the_same(uninterrup
         run_in_process(tmp_path / "rnd", "intrinsic_reward=rnd", "heatmap_every=1")
 
 
-@pytest.mark.slow
 def test_a_bad_config_leaves_nothing_on_disk(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / "cee_us.py"), "env=construction",
-         "env.num_blocks=-1", f"output_dir={tmp_path / 'run'}"],
-        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 1
-    assert proc.stderr.strip().splitlines() == [
-        "config error: env.num_blocks: ConstructionSection.num_blocks must be in 1..8, got -1"]
+    """In this process (the command line's one line: tests/e2e/test_recipes.py)."""
+    from helpers import start_in_process
+
+    out = start_in_process("cee_us.py", "env=construction", "env.num_blocks=-1",
+                           f"output_dir={tmp_path / 'run'}")
+    assert out == "config error: env.num_blocks: ConstructionSection.num_blocks must be in 1..8, got -1"
     assert not (tmp_path / "run").exists()
 
 
