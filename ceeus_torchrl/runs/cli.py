@@ -31,6 +31,17 @@ def _full_traceback() -> bool:
     return os.environ.get("HYDRA_FULL_ERROR") == "1" and os.environ.get(_ONE_LINE) != "1"
 
 
+QUIET_LOGGERS = ("absl",)
+"""Libraries whose INFO lines a recipe's log leaves out (dm_control's ``MUJOCO_GL=egl,
+attempting to import ...`` and ``MuJoCo library version is ...``, through absl)."""
+
+
+def quiet_library_loggers() -> None:
+    """Show only warnings and errors of :data:`QUIET_LOGGERS` in a recipe's INFO log."""
+    for name in QUIET_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def launch(main: Callable[[], object]) -> None:
     """Run a recipe's ``@hydra.main`` function; a command line that Hydra cannot compose
     (an unknown option, a value of the wrong type or not among a setting's choices)
@@ -39,6 +50,7 @@ def launch(main: Callable[[], object]) -> None:
     Hydra raises its errors instead of printing its report while ``HYDRA_FULL_ERROR=1``,
     so this sets it; a user who sets it gets Hydra's full report and tracebacks.
     """
+    quiet_library_loggers()
     if _full_traceback():
         main()
         return

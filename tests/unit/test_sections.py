@@ -71,3 +71,20 @@ def test_every_recipe_config_holds_plain_strings_where_it_has_choices(recipe, ov
     checkpoint saves needs an Enum class to load (``weights_only=True``)."""
     cfg = load_config(recipe, *overrides)
     assert list(_enum_values(cfg)) == []
+
+
+def test_a_recipe_log_leaves_out_dm_controls_info_lines(caplog):
+    """dm_control's absl INFO lines (MUJOCO_GL, the MuJoCo version) stay out; warnings stay."""
+    import logging
+
+    from absl import logging as absl_logging
+
+    before = logging.getLogger("absl").level
+    try:
+        runs.quiet_library_loggers()
+        with caplog.at_level(logging.INFO):
+            absl_logging.info("MUJOCO_GL=egl, attempting to import specified OpenGL backend.")
+            absl_logging.warning("a real problem")
+        assert "MUJOCO_GL" not in caplog.text and "a real problem" in caplog.text
+    finally:
+        logging.getLogger("absl").setLevel(before)
