@@ -96,6 +96,23 @@ def _line_style(k: int) -> dict[str, Any]:
             "markerfacecolor": "none" if k % 2 else None}
 
 
+def _iteration_axis(ax, iterations: Sequence[int],
+                    fractions: Sequence[float] | None = None) -> None:
+    """Whole free-play iterations on the x axis (each one when there are few);
+    ``fractions``: a y axis from 0 to just above their largest value (at most 1)."""
+    from matplotlib.ticker import MaxNLocator
+
+    shown = sorted(set(iterations))
+    if 0 < len(shown) <= 8:
+        ax.set_xticks(shown)
+        if len(shown) == 1:
+            ax.set_xlim(shown[0] - 1, shown[0] + 1)
+    else:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if fractions is not None:
+        ax.set_ylim(0.0, min(1.0, 1.1 * max(fractions, default=0.0)) or 1.0)
+
+
 def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
     """Success against free-play iteration, a panel per task, a line per method (Fig. S10)."""
     import matplotlib
@@ -120,6 +137,8 @@ def plot_curves(summary: Mapping[str, Any], path: Path) -> None:
                             [a + b for a, b in zip(y, err, strict=True)], alpha=0.2)
         ax.set(title=f"{task}, {n} objects", xlabel="free-play iteration",
                ylabel="success rate", ylim=(-0.02, 1.02))
+        _iteration_axis(ax, [e["iteration"] for e in entries
+                             if e["task"] == task and e["num_objects"] == n])
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
@@ -199,12 +218,16 @@ def plot_interaction(summary: Mapping[str, Mapping[str, Any]], path: Path) -> No
         return
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
     for ax, metric in zip(axes[0], metrics, strict=True):
+        steps, values = [], []
         for k, (method, per) in enumerate(sorted(summary.items())):
             if metric in per:
                 x, y = zip(*per[metric]["curve"], strict=True)
                 ax.plot(x, y, label=method, **_line_style(k))
+                steps += x
+                values += y
         ax.set(title=metric.removeprefix("rel_").replace("_", " "), xlabel="free-play iteration",
                ylabel="fraction of steps")
+        _iteration_axis(ax, steps, values)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
