@@ -79,6 +79,8 @@ def zero_shot(raw: DictConfig, out_dir: Path) -> None:
     episodes = [evaluation.Episode(checkpoint, method, checkpoint, None, iteration, spec, e,
                                    cfg.seed + e, steps) for e in range(cfg.episodes)]
 
+    print(f"zero-shot: {len(episodes)} episode(s) of {cfg.task.name} ({cfg.num_objects} objects, "
+          f"{steps} steps), {method} -> {out_dir}")
     # A bar over env steps (an episode takes minutes), with the scores so far.
     bar = tqdm(total=len(episodes) * steps, desc=f"zero-shot {cfg.task.name}", unit="step")
     frames, scores = [], []

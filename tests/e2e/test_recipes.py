@@ -97,6 +97,8 @@ def test_zero_shot_push_writes_results(playground_run: Path, tmp_path: Path):
     assert 0.0 <= result["success_mean"] <= 1.0
     assert "| playground | push | 6 |" in (out / "results.md").read_text()
     assert "success" in proc.stdout
+    assert proc.stdout.startswith("zero-shot: 2 episode(s) of push (6 objects, 4 steps)")
+    assert proc.stdout.splitlines()[0].endswith(str(out))  # where it writes, first
 
 
 @pytest.mark.slow
