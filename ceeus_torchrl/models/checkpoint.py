@@ -204,6 +204,7 @@ def save_world_model(
     trainer: EnsembleTrainer | None = None,
     *,
     extra: Mapping[str, Any] | None = None,
+    weights_dtype: torch.dtype | None = None,
 ) -> Path:
     """Write model weights + normalisers (+ trainer/optimiser state) atomically.
 
@@ -216,16 +217,23 @@ def save_world_model(
         model: the ensemble (its normalisers are buffers of its state_dict).
         trainer: optionally its trainer (optimiser state, shuffling RNG, counters).
         extra: optional small picklable-free metadata (numbers, strings, tensors).
+        weights_dtype: store the learned weights in this dtype (``torch.float16``:
+            half the file, for shipping a wide model; the normalisers keep their
+            precision); loading casts them back to the model's dtype.
 
     Returns:
         The path written.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = model.state_dict()
+    if weights_dtype is not None:
+        weights = {name for name, _ in model.named_parameters()}
+        state = {k: v.to(weights_dtype) if k in weights else v for k, v in state.items()}
     payload: dict[str, Any] = {
         "format": FORMAT,
         "config": model.config,
-        "model": model.state_dict(),
+        "model": state,
         "trainer": None if trainer is None else trainer.state_dict(),
         "extra": dict(extra) if extra else {},
     }

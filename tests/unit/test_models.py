@@ -830,3 +830,24 @@ def test_the_robodesk_mlp_is_the_originals():
     assert (model.config["hidden"], model.config["num_layers"]) == (1024, 4)
     assert training_preset("construction", "mlp").num_layers is None  # the kind's default, 3
     assert load_config("cee_us", "env=construction", "model=mlp").model.num_layers == 3
+
+
+def test_weights_stored_in_half_precision_load_back_into_the_same_model(tmp_path):
+    """save_world_model(weights_dtype=float16): half the file, the normalisers exact, the
+    predictions within float16 rounding of the original's."""
+    from ceeus_torchrl.models import load_world_model, save_world_model
+
+    torch.manual_seed(0)
+    model = GNNEnsemble(4, 6, 2, static_dim=3, hidden=64)
+    model.module.agent_norm.update(torch.randn(50, 4) * 3)
+    full = save_world_model(tmp_path / "full.pt", model, extra={"env": "playground"})
+    half = save_world_model(tmp_path / "half.pt", model, extra={"env": "playground"},
+                            weights_dtype=torch.float16)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    loaded = load_world_model(half)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    torch.testing.assert_close(loaded.module.agent_norm.scale, model.module.agent_norm.scale)
+    inputs = (torch.randn(8, 5, 4), torch.randn(8, 5, 3, 6), torch.randn(8, 3, 3), torch.rand(8, 2))
+    want, got = model.module(*inputs), loaded.module(*inputs)
+    for w, o in zip(want, got, strict=True):
+        torch.testing.assert_close(o, w, rtol=2e-2, atol=2e-2)
