@@ -37,7 +37,7 @@ def test_every_shipped_model_loads_by_name_for_the_env_it_names(name: str):
 
 
 def test_the_scripted_data_models_are_shipped():
-    assert {"playground-scripted", "construction-scripted"} <= set(pretrained_names())
+    assert {"playground-scripted", "construction-scripted", "robodesk-scripted"} <= set(pretrained_names())
 
 
 def test_unknown_pretrained_name_lists_the_shipped_ones():
