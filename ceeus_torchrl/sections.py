@@ -21,6 +21,7 @@ from omegaconf import MISSING
 
 from ceeus_torchrl.envs.construction import MAX_BLOCKS
 from ceeus_torchrl.envs.playground import MAX_OBJECTS, VALID_OBJECT_TYPES
+from ceeus_torchrl.metrics.success import COUNTINGS
 from ceeus_torchrl.models import GNNEnsemble, MLPEnsemble
 from ceeus_torchrl.models.layers import INIT_MODES
 from ceeus_torchrl.models.presets import NORMALIZER_MODES
@@ -180,6 +181,9 @@ ENV_SECTIONS: dict[str, type[EnvSection]] = {
 }
 
 
+Counting = choices("Counting", COUNTINGS, __name__)
+"""How pick & place and stacking episodes are counted (``zero_shot.py``'s ``task.counting``,
+``evaluate.py``'s ``counting``; :func:`~ceeus_torchrl.metrics.episode_score`)."""
 NormalizerMode = choices("NormalizerMode", NORMALIZER_MODES, __name__)
 InitMode = choices("InitMode", INIT_MODES, __name__)
 DisagreementKind = choices("DisagreementKind", DISAGREEMENT_KINDS, __name__)

@@ -73,7 +73,8 @@ def episode_score(
     if success.shape[-1] == 0:
         raise ValueError("episode_score: the episode has no steps")
     if counting not in COUNTINGS:
-        raise ValueError(f"unknown counting {counting!r}; expected one of 'total', 'consecutive'")
+        raise ValueError(f"unknown counting {counting!r}; expected one of "
+                         f"{', '.join(repr(c) for c in COUNTINGS)}")
     total = counting == "total"
     if scoring == "final":
         return success[..., -1]

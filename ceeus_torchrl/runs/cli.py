@@ -72,12 +72,12 @@ def one_line_config_errors() -> Iterator[None]:
         raise SystemExit(f"config error: {_composition_message(err)}") from None
 
 
-def did_you_mean(name: str, known: Iterable[str]) -> str:
-    """`` (did you mean X?)`` for the known name closest to ``name``, else ``""``."""
+def did_you_mean(name: str, known: Iterable[str], prefix: str = "") -> str:
+    """`` (did you mean PREFIX+X?)`` for the known name X closest to ``name``, else ``""``."""
     import difflib
 
     close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.5)
-    return f" (did you mean {close[0]}?)" if close else ""
+    return f" (did you mean {prefix}{close[0]}?)" if close else ""
 
 
 def _composition_message(err: BaseException) -> str:
@@ -98,10 +98,8 @@ def _composition_message(err: BaseException) -> str:
         section = getattr(cause, "object_type", None)
         if dataclasses.is_dataclass(section):  # an unknown key: the section's closest one
             parent, _, name = key.rpartition(".")
-            names = [f.name for f in dataclasses.fields(section)]
-            hint = did_you_mean(name, names)
-            if hint:
-                first += hint.replace("mean ", f"mean {parent + '.' if parent else ''}")
+            first += did_you_mean(name, [f.name for f in dataclasses.fields(section)],
+                                  prefix=f"{parent}." if parent else "")
     return f"{key}: {first}" if key else first
 
 

@@ -159,7 +159,7 @@ def load(cfg: DictConfig) -> Any:
         known = {f.name for f in dataclasses.fields(OmegaConf.get_type(node))}
         for key in node:
             if key not in known:
-                hint = runs.did_you_mean(key, known).replace("mean ", f"mean {path}")
+                hint = runs.did_you_mean(key, known, prefix=path)
                 raise SystemExit(f"config error: {path}{key} is not a key of the config"
                                  f"{hint or ' (--cfg job lists them)'}")
     try:

@@ -11,9 +11,9 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
-from ceeus_torchrl.metrics.success import COUNTINGS
 from ceeus_torchrl.planners import ICEMConfig
 from ceeus_torchrl.sections import (
+    Counting,
     PlannerOptions,
     RaySection,
     at_least,
@@ -32,7 +32,6 @@ PlannerOverrides = dataclasses.make_dataclass(
         "which overrides it in every task.")},
 )
 Forms = choices("Forms", ("published", "paper"), __name__)
-Counting = choices("Counting", COUNTINGS, __name__)
 EnvName = choices("EnvName", ENVS, __name__)
 
 

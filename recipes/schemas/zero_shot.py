@@ -11,9 +11,9 @@ from omegaconf import MISSING
 
 from ceeus_torchrl.envs.factory import object_range
 from ceeus_torchrl.evaluation.episodes import TaskSpec
-from ceeus_torchrl.metrics.success import COUNTINGS
 from ceeus_torchrl.sections import (
     ENV_SECTIONS,
+    Counting,
     at_least,
     check_choices,
     choices,
@@ -22,8 +22,6 @@ from ceeus_torchrl.sections import (
 )
 from ceeus_torchrl.tasks import Task, get_task, task_names
 from schemas.common import RecipeConfig, node_of, schema
-
-Counting = choices("Counting", COUNTINGS, __name__)
 
 
 @dataclass
